@@ -1,0 +1,41 @@
+# Every target installs what it needs first: `setup` makes .venv and installs the project
+# (editable) with its test extras; it reruns only when pyproject.toml changes.
+PYTHON ?= $(shell command -v python3.11 || command -v python3)
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed
+POKE   := $(BIN)/poke
+
+.PHONY: setup test test-fast reconstruct status bench clean-venv
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml
+	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check -e '.[test]'
+	@touch $(STAMP)
+
+test: setup
+	$(BIN)/python -m pytest
+
+test-fast: setup
+	$(BIN)/python -m pytest -m "not slow"
+
+# The main job on the embedded default config. Until the `evaluate` stage exists it runs
+# whatever DAG there is, and says so.
+reconstruct: setup
+	@if $(POKE) dag --has evaluate; then \
+		$(POKE) run evaluate $(ARGS); \
+	else \
+		echo "make reconstruct: no 'evaluate' stage yet; running the whole DAG that exists:"; \
+		$(POKE) run $(ARGS); \
+	fi
+
+status: setup
+	$(POKE) status $(ARGS)
+
+bench: setup
+	$(BIN)/python bench/engine.py
+
+clean-venv:
+	rm -rf $(VENV)
