@@ -209,8 +209,8 @@ class Scheduler:
                     verbose=verbose,
                     command=command,
                 )
-                if isinstance(executor, InlineExecutor):
-                    self.echo(f"  {name:<16} {'':<15} running ...")
+                if isinstance(executor, InlineExecutor) and sys.stdout.isatty():
+                    print(f"  {name:<16} {'':<15} running ...", end="\r", flush=True)
                 running[executor.submit(job)] = (name, time.monotonic())
             if progressed:  # restored stages may have made others ready: look again first
                 done = [f for f in running if f.done()]

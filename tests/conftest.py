@@ -133,6 +133,8 @@ TOY_FILES = {
         def run(ctx):
             p = ctx.params.slow
             _count(ctx.stage)
+            for _ in ctx.progress(range(3), desc="warm-up", unit="step"):
+                pass
             (ctx.workdir / "partial.bin").write_bytes(b"x" * 1000)
             if not os.environ.get("TOY_NO_SLEEP"):  # lets a test rerun the same key quickly
                 time.sleep(p.sleep_s)

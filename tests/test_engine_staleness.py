@@ -139,3 +139,4 @@ def test_parallel_jobs_run_independent_stages_at_once(toy):
     assert elapsed < 1.5 * 2 + 2.5, elapsed  # the two 1.5 s sleeps overlapped
     log = (toy.store / "slow" / toy.versions("slow")[0] / "log.txt").read_text()
     assert "input numbers = source@" in log
+    assert "warm-up: 3 step in" in log  # the progress bar leaves a summary in the log
