@@ -141,7 +141,7 @@ def _run_and_commit(job: StageJob, store: Store, notes: list[str]) -> JobResult:
         return JobResult(job.stage, "ran", version, duration, notes=notes)
     except BaseException as exc:
         if logger.handlers:
-            logger.error("stage failed:\n%s", traceback.format_exc())
+            logger.error("stage failed:\n%s", traceback.format_exc(), extra={"file_only": True})
             _close_log(logger, handlers)
         elif log_path.is_file():
             with open(log_path, "a") as f:
@@ -163,6 +163,7 @@ def _open_log(job: StageJob, version: str, path: Path) -> tuple[logging.Logger, 
     console = logging.StreamHandler(sys.__stderr__)
     console.setLevel(logging.INFO if job.verbose else logging.WARNING)
     console.setFormatter(logging.Formatter(f"  {job.stage}: %(levelname)s %(message)s"))
+    console.addFilter(lambda record: not getattr(record, "file_only", False))
     handlers = [file_handler, console]
     for h in handlers:
         logger.addHandler(h)

@@ -1,0 +1,21 @@
+# A tiny scene for tests and quick checks: one object, two pokes, small images.
+# Layer it on the default: poke run poke -c configs/tiny.yaml
+scene:
+  objects:
+    - name: box
+      shape: box
+      size: [0.12, 0.08, 0.06]
+      texture: procedural
+      texture_seed: 23
+      mass_kg: 0.2
+  camera:
+    width: 320
+    height: 160
+    fx: 270.0
+    fy: 270.0
+    fps: 5.0
+  placement:
+    region_min: [0.46, -0.08]
+    region_max: [0.6, 0.08]
+poking:
+  iterations: 2

@@ -1,0 +1,33 @@
+"""Stage ``poke``: poke every proposal (supplementary Algorithm 1) and record it all.
+
+Proposals are poked in the paper's order (distance to the plane's right-down corner). Each
+gets up to N_p pokes; before each, the start/end path is checked against the other
+proposals, the table and the arm's reach, and an unsafe poke is logged and skipped. After
+each poke the proposal's box is updated by flow-based registration; a proposal that did
+not move is negative and is pruned. The camera records at a fixed rate while objects
+move, into a ROS 2 MCAP recording: the boundary, nothing downstream reads the simulator.
+The simulator's ground truth goes to the separate ``gt`` output (evaluation only).
+"""
+
+from __future__ import annotations
+
+from pipeline import Stage
+from stages.discovery import ProposalParams
+from stages.poking_policy import PokingParams
+from stages.sim_world import SceneParams
+
+
+def run(ctx) -> None:
+    from stages.poke_session import run_poking
+
+    run_poking(ctx)
+
+
+STAGE = Stage(
+    name="poke",
+    run=run,
+    inputs={"world": "scene.world", "proposals": "proposals.proposals"},
+    params={"scene": SceneParams, "proposals": ProposalParams, "poking": PokingParams},
+    outputs={"recording": "recording.mcap", "log": "poke_log.json", "gt": "gt", "preview": "preview.png"},
+    description="poke the proposals, prune the immovable ones, record the ROS 2 MCAP (+ sim ground truth)",
+)

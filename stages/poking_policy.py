@@ -1,0 +1,135 @@
+"""The paper's heuristic poking policy (supplementary Algorithm 1) and its safety checks.
+
+All geometry is in the world frame's bird's-eye view (x, y, metres): z is perpendicular to
+the table, as in the supplementary.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from stages.discovery import TrackParams
+
+
+@dataclass
+class PokingParams:
+    iterations: int = 4  # N_p
+    start_distance: float = 0.45  # d_s, in units of the box's long side (d is not normalised)
+    poke_distance: float = 0.6  # d_p, likewise
+    tool_height_m: float = 0.015  # tool tip above the plane, constant during a poke
+    approach_height_m: float = 0.25  # tool tip height when moving above the table
+    approach_speed: float = 0.2  # m/s
+    push_speed: float = 0.05
+    lift_speed: float = 0.15
+    linear_accel: float = 0.5  # m/s^2
+    joint_speed: float = 1.2  # rad/s
+    joint_accel: float = 2.5
+    settle_s: float = 0.5  # recorded after each push while the object comes to rest
+    safety_margin_m: float = 0.015  # clearance kept from other proposals
+    wrist_radius_m: float = 0.06  # used for proposals taller than the pusher's free length
+    path_check_step_m: float = 0.02  # reach is checked every this far along the poke
+    track: TrackParams = field(default_factory=TrackParams)  # box update after each poke
+
+
+def poking_order(centres: np.ndarray, corner: np.ndarray) -> list[int]:
+    """Proposal indices sorted by the distance of their centre (N, 2) to the plane's
+    right-down corner (2,), increasing (the paper's order)."""
+    d = np.linalg.norm(np.asarray(centres)[:, :2] - np.asarray(corner)[:2], axis=1)
+    return [int(i) for i in np.argsort(d, kind="stable")]
+
+
+@dataclass
+class PokeGeometry:
+    p1: np.ndarray
+    p2: np.ndarray
+    r_deg: float
+    direction: np.ndarray  # d = R(r) (p2 - p1)
+    contact: np.ndarray  # p = p1 + (p2 - p1) / 3
+    start: np.ndarray  # s = p - d d_s
+    end: np.ndarray  # e = p + d d_p
+
+
+def poke_start_end(corners: np.ndarray, start_distance: float, poke_distance: float) -> PokeGeometry:
+    """Algorithm 1, lines 3-16, for a bird's-eye-view box ``corners`` (4, 2)."""
+    B = np.asarray(corners, dtype=float)[:, :2]
+    b = B[np.lexsort((B[:, 1], B[:, 0]))]  # sort B by b_x increasingly (ties by b_y: b4 is b1's diagonal)
+    if np.linalg.norm(b[0] - b[1]) < np.linalg.norm(b[0] - b[2]):
+        p1, p2 = b[0], b[2]
+    else:
+        p1, p2 = b[0], b[1]
+    r = 75.0
+    if p1[1] < p2[1]:
+        p1, p2 = p2, p1
+        r = 105.0
+    a = np.radians(r)
+    R = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    d = R @ (p2 - p1)
+    p = p1 + (p2 - p1) / 3.0
+    return PokeGeometry(p1.copy(), p2.copy(), r, d, p, p - d * start_distance, p + d * poke_distance)
+
+
+# ----------------------------------------------------------------------------- safety
+def _segment_box_distance(a: np.ndarray, b: np.ndarray, corners: np.ndarray) -> float:
+    """Smallest distance (m) between segment a-b (2,) and the convex box ``corners`` (4, 2)
+    (0 when they intersect)."""
+    if _point_in_box(a, corners) or _point_in_box(b, corners):
+        return 0.0
+    best = np.inf
+    for i in range(4):
+        c, d = corners[i], corners[(i + 1) % 4]
+        if _segments_intersect(a, b, c, d):
+            return 0.0
+        best = min(best, _point_segment(a, c, d), _point_segment(b, c, d), _point_segment(c, a, b), _point_segment(d, a, b))
+    return float(best)
+
+
+def _cross2(a: np.ndarray, b: np.ndarray) -> float:
+    return float(a[0] * b[1] - a[1] * b[0])
+
+
+def _point_in_box(p: np.ndarray, corners: np.ndarray) -> bool:
+    signs = []
+    for i in range(4):
+        c, d = corners[i], corners[(i + 1) % 4]
+        signs.append(_cross2(d - c, p - c))
+    signs = np.array(signs)
+    return bool(np.all(signs >= 0) or np.all(signs <= 0))
+
+
+def _point_segment(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    ab = b - a
+    t = np.clip(np.dot(p - a, ab) / max(np.dot(ab, ab), 1e-12), 0, 1)
+    return float(np.linalg.norm(p - (a + t * ab)))
+
+
+def _segments_intersect(a, b, c, d) -> bool:
+    def orient(p, q, r):
+        return np.sign(_cross2(q - p, r - p))
+
+    return orient(a, b, c) * orient(a, b, d) < 0 and orient(c, d, a) * orient(c, d, b) < 0
+
+
+def check_path_clear(start: np.ndarray, end: np.ndarray, target: int, boxes: dict[int, np.ndarray],
+                     heights: dict[int, float], tool_radius: float, pusher_free_length: float,
+                     params: PokingParams) -> tuple[bool, str]:
+    """Whether the tool, descending at ``start``, pushing to ``end`` and rising there, keeps
+    clear of every proposal but ``target`` (bird's-eye-view boxes, heights above the plane)."""
+    if _point_in_box(start, boxes[target]) or _segment_box_distance(start, start, boxes[target]) < tool_radius:
+        return False, f"the start point lies on proposal {target} itself"
+    for pid, corners in boxes.items():
+        if pid == target:
+            continue
+        clearance = tool_radius + params.safety_margin_m
+        if heights[pid] > pusher_free_length - params.safety_margin_m:
+            clearance = max(clearance, params.wrist_radius_m + params.safety_margin_m)  # the wrist passes low
+        dist = _segment_box_distance(start, end, corners)
+        if dist < clearance:
+            return False, f"the poke path passes {dist * 100:.1f} cm from proposal {pid} (needs {clearance * 100:.1f} cm)"
+    return True, ""
+
+
+def inside_region(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> bool:
+    p = np.atleast_2d(points)[:, :2]
+    return bool(np.all((p >= lo) & (p <= hi)))

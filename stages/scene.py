@@ -1,0 +1,94 @@
+"""Stage ``scene``: the world description (table, UR5 with pusher, camera, objects).
+
+Objects are placed at seeded random, non-overlapping poses inside the placement region;
+their textured models and URDFs are written next to ``world.json``. A real setup would
+describe its table the same way, minus the objects (they are what the robot discovers).
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from pipeline import Stage
+from stages.sim_world import SceneParams
+
+
+def place_objects(footprints: list[float], params: SceneParams) -> list[tuple[float, float, float]]:
+    """Seeded non-overlapping (x, y, yaw) for objects with the given footprint radii (m)."""
+    rng = np.random.default_rng(params.seed)
+    lo, hi = np.array(params.placement.region_min), np.array(params.placement.region_max)
+    placed: list[tuple[float, float, float]] = []
+    for i, radius in enumerate(footprints):
+        for _ in range(params.placement.max_tries):
+            xy = rng.uniform(lo + radius, hi - radius) if np.all(hi - lo > 2 * radius) else (lo + hi) / 2
+            if all(np.hypot(*(xy - np.array(q[:2]))) >= radius + footprints[j] + params.placement.min_gap_m
+                   for j, q in enumerate(placed)):
+                placed.append((float(xy[0]), float(xy[1]), float(rng.uniform(-np.pi, np.pi))))
+                break
+        else:
+            raise ValueError(
+                f"cannot place object {i} (footprint radius {radius:.3f} m) without overlap inside "
+                f"scene.placement region {lo.tolist()}..{hi.tolist()} after {params.placement.max_tries} tries; "
+                f"enlarge the region, reduce scene.placement.min_gap_m or use fewer objects"
+            )
+    return placed
+
+
+def run(ctx) -> None:
+    from stages.camera import PinholeCamera, look_at
+    from stages.geometry import make_transform, rotation_about_z
+    from stages.object_models import prepare_object
+    from stages.robot.ur5_model import TIP_LINK, UR5_JOINTS, write_robot_urdf
+    from stages.sim_world import object_pose_dict, write_table_texture
+
+    p: SceneParams = ctx.params.scene
+    if not p.objects:
+        raise ValueError("scene.objects is empty: a scene needs at least one object (see configs/default.yaml)")
+    names = [o.name for o in p.objects]
+    if len(set(names)) != len(names):
+        raise ValueError(f"scene.objects names must be unique, got {names}")
+    out = ctx.outputs["world"]
+    out.mkdir(parents=True, exist_ok=True)
+    prepared = [prepare_object(spec, out / "objects") for spec in ctx.progress(p.objects, desc="object models", unit="obj")]
+    poses = place_objects([o.footprint_radius for o in prepared], p)
+    objects = []
+    for spec, prep, (x, y, yaw) in zip(p.objects, prepared, poses):
+        T = make_transform(rotation_about_z(yaw), [x, y, prep.half_height + 0.001])
+        objects.append({
+            "name": spec.name,
+            "urdf": str(prep.urdf.relative_to(out)),
+            "model": str(prep.visual_obj.relative_to(out)),
+            "fixed": spec.fixed,
+            "extents_m": prep.extents,
+            "footprint_radius_m": prep.footprint_radius,
+            **object_pose_dict(T),
+        })
+    robot_urdf = write_robot_urdf(out / "robot" / "ur5_pusher.urdf", p.robot.pusher, p.robot.urdf)
+    write_table_texture(out / "table.png", p.table.texture_seed)
+    c = p.camera
+    cam = PinholeCamera.from_fov(c.width, c.height, c.fx, c.fy)
+    world = {
+        "frame": "world: z up, perpendicular to the table top at z = 0",
+        "objects": objects,
+        "table": {"size_m": list(p.table.size_m), "centre_xy": list(p.table.centre_xy), "friction": p.table.friction,
+                  "texture": "table.png", "top_z": 0.0},
+        "robot": {"urdf": str(robot_urdf.relative_to(out)), "base_xyz": list(p.robot.base_xyz), "home_q": list(p.robot.home_q),
+                  "joint_names": UR5_JOINTS, "tip_link": TIP_LINK},
+        "camera": {"K": cam.K.tolist(), "width": c.width, "height": c.height, "near_m": c.near_m, "far_m": c.far_m,
+                   "fps": c.fps, "T_world_cam": look_at(c.position, c.look_at).tolist()},
+        "physics": {"timestep_s": p.physics.timestep_s, "solver_iterations": p.physics.solver_iterations},
+    }
+    (out / "world.json").write_text(json.dumps(world, indent=2))
+    ctx.metrics["objects"] = len(objects)
+    ctx.metrics["fixed_objects"] = sum(o["fixed"] for o in objects)
+
+
+STAGE = Stage(
+    name="scene",
+    run=run,
+    params={"scene": SceneParams},
+    outputs={"world": "world"},
+    description="world description: table, UR5 + pusher, camera, objects at seeded poses",
+)

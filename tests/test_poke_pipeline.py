@@ -1,0 +1,133 @@
+"""The discovery chain end to end on the tiny scene: scene -> capture -> proposals -> poke,
+read back with an independent ROS 2 reader; determinism; clear errors on bad scenes."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from conftest import POKE_CMD, REPO
+
+TINY = ["-c", "configs/tiny.yaml"]
+
+
+def _poke(store: Path, *args: str, check: bool = True) -> subprocess.CompletedProcess:
+    proc = subprocess.run([*POKE_CMD, *args, "--store", str(store)], cwd=REPO, capture_output=True, text=True,
+                          timeout=900)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"poke {' '.join(args)} failed:\n{proc.stdout}\n{proc.stderr}")
+    return proc
+
+
+@pytest.fixture(scope="module")
+def tiny_store(tmp_path_factory) -> Path:
+    store = tmp_path_factory.mktemp("store")
+    _poke(store, "run", "poke", *TINY)
+    return store
+
+
+def _show(store: Path, spec: str) -> dict:
+    return json.loads(_poke(store, "show", spec, "--json").stdout)
+
+
+@pytest.mark.slow
+def test_tiny_chain_discovers_the_object_and_records_ros2(tiny_store):
+    from rosbags.highlevel import AnyReader
+
+    m = _show(tiny_store, "poke")
+    metrics = m["metrics"]
+    assert metrics["proposals"] == 1 and metrics["discovered"] == [0] and metrics["pruned"] == []
+    assert metrics["pokes_executed"] == {"0": 2} and metrics["pokes_skipped"] == {"0": 0}
+    frames = metrics["frames"]
+    assert frames > 10
+    rec = Path(m["path"]) / "recording.mcap"
+    with AnyReader([rec]) as reader:
+        types = {c.topic: c.msgtype for c in reader.connections}
+        counts = {c.topic: c.msgcount for c in reader.connections}
+        assert types["/camera/color/image_raw"] == "sensor_msgs/msg/Image"
+        assert types["/camera/aligned_depth_to_color/image_raw"] == "sensor_msgs/msg/Image"
+        assert types["/camera/color/camera_info"] == "sensor_msgs/msg/CameraInfo"
+        assert types["/joint_states"] == "sensor_msgs/msg/JointState"
+        assert types["/tf_static"] == "tf2_msgs/msg/TFMessage"
+        assert types["/poke/events"] == "std_msgs/msg/String"
+        assert counts["/camera/color/image_raw"] == frames == counts["/camera/aligned_depth_to_color/image_raw"]
+        assert counts["/camera/color/camera_info"] == frames
+        assert counts["/joint_states"] > frames
+        events = []
+        for conn, _, raw in reader.messages([c for c in reader.connections if c.topic in ("/poke/events", "/camera/color/image_raw")]):
+            msg = reader.deserialize(raw, conn.msgtype)
+            if conn.topic == "/poke/events":
+                events.append(json.loads(msg.data))
+            else:
+                assert (msg.width, msg.height, msg.encoding) == (320, 160, "rgb8")
+    phases = [e["phase"] for e in events]
+    assert phases.count("start") == 2 and phases.count("end") == 2
+    # the gt output is there for evaluation, with a mask and a pose per frame
+    gt = Path(m["path"]) / "gt"
+    assert len(list((gt / "segmentation").glob("*.png"))) == frames
+    assert len(json.loads((gt / "poses.json").read_text())["frames"]) == frames
+    assert json.loads((gt / "gt.json").read_text())["proposals"]["0"] == {"object": "box", "movable": True}
+    assert metrics["sim"]["contacts_non_target_steps"] == {}
+
+
+@pytest.mark.slow
+def test_recording_is_byte_identical_when_rerun(tiny_store):
+    first = Path(_show(tiny_store, "poke")["path"]) / "recording.mcap"
+    _poke(tiny_store, "run", "poke", "--force", *TINY)
+    second = Path(_show(tiny_store, "poke")["path"]) / "recording.mcap"
+    assert first != second
+    assert first.read_bytes() == second.read_bytes()
+
+
+@pytest.mark.slow
+def test_reader_gives_frames_without_mcap_knowledge(tiny_store):
+    import numpy as np
+
+    from stages.recording import Recording
+
+    rec = Recording(Path(_show(tiny_store, "poke")["path"]) / "recording.mcap")
+    assert rec.image_size == (320, 160)
+    f = rec.frame(3)
+    assert f.rgb.shape == (160, 320, 3) and f.depth.dtype == np.float32
+    assert np.isnan(f.depth).any() and np.nanmin(f.depth) > 0.3
+    assert len(f.joint_names) == 6 and f.joint_positions.shape == (6,)
+    cam = rec.T_world_cam
+    assert cam[2, 3] > 0.4  # above the table
+
+
+def test_a_scene_without_objects_is_a_clear_error(tmp_path):
+    proc = _poke(tmp_path, "run", "scene", "-s", "scene.objects=[]", check=False)
+    assert proc.returncode == 1
+    assert "scene.objects is empty" in proc.stderr
+
+
+def test_a_table_with_nothing_on_it_gives_no_proposals_error(tmp_path):
+    proc = _poke(tmp_path, "run", "proposals", *TINY, "-s", "proposals.region_min=[0.8, 0.35]",
+                 "-s", "proposals.region_max=[0.85, 0.4]", check=False)
+    assert proc.returncode == 1
+    assert "no object proposal above the table" in proc.stderr
+
+
+def test_unreachable_robot_fails_fast_naming_the_address(tmp_path):
+    import time
+
+    t0 = time.monotonic()
+    proc = _poke(tmp_path, "run", "poke", *TINY, "-s", "scene.robot.backend=ur_rtde",
+                 "-s", "scene.robot.host=127.0.0.1", "-s", "scene.robot.connect_timeout_s=3", check=False)
+    assert proc.returncode == 1
+    assert "127.0.0.1" in proc.stderr and "stage 'poke' failed" in proc.stderr
+    assert time.monotonic() - t0 < 60  # scene, capture and proposals run first
+
+
+def test_ground_truth_is_read_by_evaluation_stages_only():
+    from pipeline.project import Project
+
+    dag = Project.find(REPO).dag()
+    for stage in dag.stages.values():
+        for local, ref in stage.input_refs.items():
+            reads_gt = ref.stage == "poke" and ref.output in (None, "gt")
+            if reads_gt:
+                assert stage.name.startswith("evaluate"), f"stage '{stage.name}' input '{local}' reads poke's ground truth"
