@@ -6,7 +6,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 POKE   := $(BIN)/poke
 
-.PHONY: setup test test-fast reconstruct status bench clean-venv
+.PHONY: setup test test-fast reconstruct status bench bench-discovery clean-venv
 
 setup: $(STAMP)
 
@@ -36,6 +36,9 @@ status: setup
 
 bench: setup
 	$(BIN)/python bench/engine.py
+
+bench-discovery: setup
+	$(BIN)/python bench/discovery.py --json bench/out/discovery.json
 
 clean-venv:
 	rm -rf $(VENV)

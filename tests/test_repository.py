@@ -22,10 +22,12 @@ def test_repo_dag_loads_and_default_config_validates(tmp_path):
     assert _poke_repo(tmp_path, "dag").returncode == 0
 
 
-def test_repo_run_works_on_whatever_dag_exists(tmp_path):
-    proc = _poke_repo(tmp_path, "run")
+def test_repo_status_on_a_fresh_store_lists_every_stage_as_never_run(tmp_path):
+    proc = _poke_repo(tmp_path, "status")
     assert proc.returncode == 0, proc.stderr
-    assert "done in" in proc.stdout or "the DAG is empty" in proc.stdout
+    lines = [l.split() for l in proc.stdout.splitlines() if l.strip()]
+    assert {"scene", "capture", "proposals", "poke"} <= {l[0] for l in lines}
+    assert all("never run" in " ".join(l) for l in lines)
 
 
 def test_unknown_key_in_repo_config_is_rejected(tmp_path):
