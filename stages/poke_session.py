@@ -181,9 +181,9 @@ def run_poking(ctx) -> None:
                 T_world_base_inv = np.linalg.inv(T_world_base)
                 above = T_world_base_inv @ _tool_pose(np.r_[s3[:2], s3[2] - poking.tool_height_m + poking.approach_height_m])
                 q_above, _, _ = arm.inverse_kinematics(above, ready)
+                rec.watch = [n for n in world.objects if n != target_name]  # counted until the arm is home
                 arm.move_joints(q_above, poking.joint_speed, poking.joint_accel)
                 arm.move_linear(T_world_base_inv @ _tool_pose(s3), poking.approach_speed, poking.linear_accel)
-                rec.watch = [n for n in world.objects if n != target_name]
                 writer.write_poke_event(session.stamp_ns(), {**event, "phase": "start"})
                 rec.start()
                 stopped = False
@@ -200,9 +200,9 @@ def run_poking(ctx) -> None:
                 lift[2, 3] += poking.approach_height_m - poking.tool_height_m
                 arm.move_linear(T_world_base_inv @ lift, poking.lift_speed, poking.linear_accel)
                 rec.stop()
-                rec.watch = []
                 writer.write_poke_event(session.stamp_ns(), {**event, "phase": "end", "protective_stop": stopped})
                 arm.move_joints(home, poking.joint_speed, poking.joint_accel)
+                rec.watch = []
                 world.settle(0.2)
                 after = rec.capture()
                 st.executed += 1
