@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -13,7 +14,8 @@ from stages.camera import PinholeCamera
 from stages.depth_noise import depth_to_millimetres
 from stages.discovery import Plane, Proposal, ProposalParams, TrackFrame, track_proposal
 from stages.geometry import make_transform, rotation_about_z, yaw_of
-from stages.poking_policy import PokingParams, check_path_clear, inside_region, poke_start_end, poking_order
+from stages.poking_policy import (PokingParams, check_path_clear, inside_region, mirrored, poke_start_end,
+                                   poking_order)
 from stages.robot.interface import RobotError
 from stages.sim_world import Observation, SceneParams
 
@@ -161,23 +163,38 @@ def run_poking(ctx) -> None:
         arrows = []
         total = len(order) * poking.iterations
         bar = ctx.progress(total=total, desc="pokes", unit="poke")
-        for pid in order:
+        queue = deque((pid, 0) for pid in order)  # (proposal, its next poke iteration)
+        deferred: set[int] = set()
+        while queue:
+            pid, first_it = queue.popleft()
             st = states[pid]
             target_name = proposal_objects.get(pid)
-            for it in range(poking.iterations):
-                bar.update(1)
+            for it in range(first_it, poking.iterations):
                 geom = poke_start_end(st.proposal.corners, poking.start_distance, poking.poke_distance)
-                s3 = np.r_[geom.start, _plane_z(plane, geom.start) + poking.tool_height_m]
-                e3 = np.r_[geom.end, _plane_z(plane, geom.end) + poking.tool_height_m]
-                event = {"proposal": pid, "iteration": it, "start": s3.tolist(), "end": e3.tolist(),
-                         "r_deg": geom.r_deg}
-                ok, why = _check_poke(arm, st, states, s3, e3, plane, pp, poking, scene, ready)
-                if not ok:
+                chosen, reasons = None, []
+                for mode, g in (("algorithm1", geom), ("mirrored", mirrored(geom, st.proposal.corners))):
+                    s3 = np.r_[g.start, _plane_z(plane, g.start) + poking.tool_height_m]
+                    e3 = np.r_[g.end, _plane_z(plane, g.end) + poking.tool_height_m]
+                    ok, why = _check_poke(arm, st, states, s3, e3, plane, pp, poking, scene, ready)
+                    if ok:
+                        chosen = (mode, g, s3, e3)
+                        break
+                    reasons.append(f"{mode}: {why}")
+                if chosen is None:
+                    why = "; ".join(reasons)
                     st.skipped += 1
+                    event = {"proposal": pid, "iteration": it, "r_deg": geom.r_deg}
                     ctx.log.warning("proposal %d poke %d skipped: %s", pid, it, why)
                     writer.write_poke_event(session.stamp_ns(), {**event, "phase": "skipped", "reason": why})
                     log.append({**event, "status": "skipped", "reason": why})
-                    break  # the box did not change: every further poke would be the same
+                    if pid not in deferred:  # the others may move out of the way: try once more at the end
+                        deferred.add(pid)
+                        queue.append((pid, it))
+                    break
+                mode, g, s3, e3 = chosen
+                event = {"proposal": pid, "iteration": it, "start": s3.tolist(), "end": e3.tolist(),
+                         "r_deg": g.r_deg, "mode": mode}
+                bar.update(1)
                 T_world_base_inv = np.linalg.inv(T_world_base)
                 above = T_world_base_inv @ _tool_pose(np.r_[s3[:2], s3[2] - poking.tool_height_m + poking.approach_height_m])
                 q_above, _, _ = arm.inverse_kinematics(above, ready)

@@ -19,7 +19,7 @@ class PokingParams:
     start_distance: float = 0.45  # d_s, in units of the box's long side (d is not normalised)
     poke_distance: float = 0.6  # d_p, likewise
     tool_height_m: float = 0.015  # tool tip above the plane, constant during a poke
-    approach_height_m: float = 0.25  # tool tip height when moving above the table
+    approach_height_m: float = 0.17  # tool tip height when moving above the table (clears the objects)
     approach_speed: float = 0.2  # m/s
     push_speed: float = 0.05
     lift_speed: float = 0.15
@@ -49,6 +49,15 @@ class PokeGeometry:
     contact: np.ndarray  # p = p1 + (p2 - p1) / 3
     start: np.ndarray  # s = p - d d_s
     end: np.ndarray  # e = p + d d_p
+
+
+def mirrored(g: PokeGeometry, corners: np.ndarray) -> PokeGeometry:
+    """The same poke reflected through the box centre: the opposite long side, the opposite
+    third, the opposite direction. It turns the object the same way (clockwise); used when
+    Algorithm 1's own poke is unsafe."""
+    c = np.asarray(corners, dtype=float)[:, :2].mean(axis=0)
+    f = lambda p: 2 * c - p  # noqa: E731
+    return PokeGeometry(f(g.p1), f(g.p2), g.r_deg, -g.direction, f(g.contact), f(g.start), f(g.end))
 
 
 def poke_start_end(corners: np.ndarray, start_distance: float, poke_distance: float) -> PokeGeometry:

@@ -12,6 +12,7 @@ import json
 import numpy as np
 
 from pipeline import Stage
+from stages.geometry import rotation_about_z
 from stages.sim_world import SceneParams
 
 
@@ -36,9 +37,37 @@ def place_objects(footprints: list[float], params: SceneParams) -> list[tuple[fl
     return placed
 
 
+def resting_pose(prepared, timestep_s: float, seconds: float = 2.0) -> tuple[np.ndarray, float, float]:
+    """How an object comes to rest on its own on a flat table: (rotation (3, 3), height of
+    its origin (m), bird's-eye-view radius around its origin in that pose (m)). Placing
+    objects in a resting pose keeps a tipping object from falling onto its neighbour."""
+    import pybullet as pb
+    import trimesh
+
+    from stages.geometry import quat_to_matrix
+
+    cid = pb.connect(pb.DIRECT)
+    try:
+        pb.setGravity(0, 0, -9.81, physicsClientId=cid)
+        pb.setPhysicsEngineParameter(fixedTimeStep=timestep_s, physicsClientId=cid)
+        ground = pb.createCollisionShape(pb.GEOM_PLANE, physicsClientId=cid)
+        pb.createMultiBody(0, ground, physicsClientId=cid)
+        uid = pb.loadURDF(str(prepared.urdf), [0, 0, prepared.half_height + 0.001], useFixedBase=prepared.fixed,
+                          physicsClientId=cid)
+        for _ in range(int(seconds / timestep_s)):
+            pb.stepSimulation(physicsClientId=cid)
+        pos, quat = pb.getBasePositionAndOrientation(uid, physicsClientId=cid)
+    finally:
+        pb.disconnect(cid)
+    R = quat_to_matrix(np.array(quat))
+    R = rotation_about_z(-np.arctan2(R[1, 0], R[0, 0])) @ R  # keep the tilt, drop the yaw
+    verts = trimesh.load(prepared.visual_obj, force="mesh", process=False).vertices @ R.T
+    return R, float(pos[2]), float(np.max(np.linalg.norm(verts[:, :2], axis=1)))
+
+
 def run(ctx) -> None:
     from stages.camera import PinholeCamera, look_at
-    from stages.geometry import make_transform, rotation_about_z
+    from stages.geometry import make_transform
     from stages.object_models import prepare_object
     from stages.robot.ur5_model import TIP_LINK, UR5_JOINTS, write_robot_urdf
     from stages.sim_world import object_pose_dict, write_table_texture
@@ -52,10 +81,11 @@ def run(ctx) -> None:
     out = ctx.outputs["world"]
     out.mkdir(parents=True, exist_ok=True)
     prepared = [prepare_object(spec, out / "objects") for spec in ctx.progress(p.objects, desc="object models", unit="obj")]
-    poses = place_objects([o.footprint_radius for o in prepared], p)
+    rests = [resting_pose(prep, p.physics.timestep_s) for prep in prepared]
+    poses = place_objects([r[2] for r in rests], p)
     objects = []
-    for spec, prep, (x, y, yaw) in zip(p.objects, prepared, poses):
-        T = make_transform(rotation_about_z(yaw), [x, y, prep.half_height + 0.001])
+    for spec, prep, (x, y, yaw), (R_rest, z_rest, _) in zip(p.objects, prepared, poses, rests):
+        T = make_transform(rotation_about_z(yaw) @ R_rest, [x, y, z_rest + 0.001])
         objects.append({
             "name": spec.name,
             "urdf": str(prep.urdf.relative_to(out)),
