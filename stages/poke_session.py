@@ -14,8 +14,8 @@ from stages.camera import PinholeCamera
 from stages.depth_noise import depth_to_millimetres
 from stages.discovery import Plane, Proposal, ProposalParams, TrackFrame, track_proposal
 from stages.geometry import make_transform, rotation_about_z, yaw_of
-from stages.poking_policy import (PokingParams, check_path_clear, inside_region, mirrored, poke_start_end,
-                                   poking_order)
+from stages.poking_policy import (PokingParams, candidate_pokes, check_path_clear, inside_region, obstacle_boxes,
+                                   poke_start_end, poking_order)
 from stages.robot.interface import RobotError
 from stages.sim_world import Observation, SceneParams
 
@@ -172,10 +172,10 @@ def run_poking(ctx) -> None:
             for it in range(first_it, poking.iterations):
                 geom = poke_start_end(st.proposal.corners, poking.start_distance, poking.poke_distance)
                 chosen, reasons = None, []
-                for mode, g in (("algorithm1", geom), ("mirrored", mirrored(geom, st.proposal.corners))):
+                for mode, g in candidate_pokes(geom, st.proposal.corners, poking.shortened_pokes):
                     s3 = np.r_[g.start, _plane_z(plane, g.start) + poking.tool_height_m]
                     e3 = np.r_[g.end, _plane_z(plane, g.end) + poking.tool_height_m]
-                    ok, why = _check_poke(arm, st, states, s3, e3, plane, pp, poking, scene, ready)
+                    ok, why = _check_poke(arm, st, states, s3, e3, plane, pp, poking, scene, ready, world.T_world_cam)
                     if ok:
                         chosen = (mode, g, s3, e3)
                         break
@@ -297,12 +297,14 @@ def _accumulated_yaw(log: list[dict], proposal_objects: dict[int, str | None]) -
 
 
 def _check_poke(arm, st: ProposalState, states: dict[int, ProposalState], s3, e3, plane: Plane,
-                pp: ProposalParams, poking: PokingParams, scene: SceneParams, ready_q) -> tuple[bool, str]:
+                pp: ProposalParams, poking: PokingParams, scene: SceneParams, ready_q,
+                T_world_cam: np.ndarray) -> tuple[bool, str]:
     """Safety of one poke: table, other proposals, and the arm's reach along the path."""
     lo, hi = np.array(pp.region_min), np.array(pp.region_max)
     if not inside_region(np.array([s3, e3]), lo, hi):
         return False, "the poke leaves the table region (proposals.region_min/max)"
-    boxes = {pid: s.proposal.corners for pid, s in states.items() if not s.pruned}
+    boxes = obstacle_boxes({pid: s.proposal.corners for pid, s in states.items() if not s.pruned},
+                           T_world_cam[:3, 3], keep=st.proposal.id)
     heights = {pid: s.proposal.height_m for pid, s in states.items() if not s.pruned}
     free_length = scene.robot.pusher.length_m + poking.tool_height_m
     ok, why = check_path_clear(s3[:2], e3[:2], st.proposal.id, boxes, heights, scene.robot.pusher.radius_m,

@@ -30,6 +30,9 @@ class PokingParams:
     safety_margin_m: float = 0.015  # clearance kept from other proposals
     wrist_radius_m: float = 0.06  # used for proposals taller than the pusher's free length
     path_check_step_m: float = 0.02  # reach is checked every this far along the poke
+    # when Algorithm 1's poke is unsafe: its mirror image, then both with the push shortened
+    # to these fractions of d_p (enough to tell a movable proposal from a fixed one)
+    shortened_pokes: tuple[float, ...] = (0.6, 0.35)
     track: TrackParams = field(default_factory=TrackParams)  # box update after each poke
 
 
@@ -58,6 +61,51 @@ def mirrored(g: PokeGeometry, corners: np.ndarray) -> PokeGeometry:
     c = np.asarray(corners, dtype=float)[:, :2].mean(axis=0)
     f = lambda p: 2 * c - p  # noqa: E731
     return PokeGeometry(f(g.p1), f(g.p2), g.r_deg, -g.direction, f(g.contact), f(g.start), f(g.end))
+
+
+def candidate_pokes(g: PokeGeometry, corners: np.ndarray, shortened: tuple[float, ...]) -> list[tuple[str, PokeGeometry]]:
+    """Pokes to try in order: Algorithm 1's, its mirror image, then both with the push
+    shortened (the end point moved towards the contact point)."""
+    base = [("algorithm1", g), ("mirrored", mirrored(g, corners))]
+    out = list(base)
+    for f in shortened:
+        for mode, b in base:
+            end = b.contact + (b.end - b.contact) * f
+            out.append((f"{mode}-x{f:g}", PokeGeometry(b.p1, b.p2, b.r_deg, b.direction, b.contact, b.start, end)))
+    return out
+
+
+def obstacle_boxes(boxes: dict[int, np.ndarray], camera_xyz: np.ndarray, keep: int) -> dict[int, np.ndarray]:
+    """Boxes of the proposals as obstacles. The camera sees only an object's near side, so
+    each box but ``keep``'s is extended away from the camera until it is as deep, along the
+    view, as it is wide across it (a cylinder seen from the front is as deep as wide)."""
+    out = {}
+    for pid, corners in boxes.items():
+        corners = np.asarray(corners, dtype=float)
+        if pid == keep:
+            out[pid] = corners
+            continue
+        c = corners.mean(axis=0)
+        view = c - np.asarray(camera_xyz)[:2]
+        view /= max(np.linalg.norm(view), 1e-9)
+        across = np.array([-view[1], view[0]])
+        depth = np.ptp(corners @ view)
+        width = np.ptp(corners @ across)
+        extra = max(width - depth, 0.0)
+        # the far side of the box moves away from the camera by ``extra``
+        far = (corners - c) @ view > 0
+        ext = corners.copy()
+        ext[far] += view * extra
+        if not far.any() or far.all():
+            ext = corners + view * extra * 0.5
+        out[pid] = _bounding_rectangle(np.vstack([corners, ext]))
+    return out
+
+
+def _bounding_rectangle(points: np.ndarray) -> np.ndarray:
+    import cv2
+
+    return cv2.boxPoints(cv2.minAreaRect(points.astype(np.float32))).astype(np.float64)
 
 
 def poke_start_end(corners: np.ndarray, start_distance: float, poke_distance: float) -> PokeGeometry:

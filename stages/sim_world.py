@@ -72,9 +72,9 @@ class RobotParams:
 
 @dataclass
 class PlacementParams:
-    region_min: tuple[float, float] = (0.36, -0.27)  # world x, y, metres
-    region_max: tuple[float, float] = (0.72, 0.27)
-    min_gap_m: float = 0.04  # free space between bird's-eye-view footprints
+    region_min: tuple[float, float] = (0.35, -0.3)  # world x, y, metres
+    region_max: tuple[float, float] = (0.75, 0.3)
+    min_gap_m: float = 0.06  # free space between bird's-eye-view footprints
     max_tries: int = 2000
 
 

@@ -119,3 +119,31 @@ def test_bev_box_of_a_rotated_rectangle():
     box = bev_box(pts)
     sides = sorted(np.linalg.norm(box - np.roll(box, 1, axis=0), axis=1))
     assert sides[2] == pytest.approx(0.1, abs=0.004) and sides[0] == pytest.approx(0.04, abs=0.004)
+
+
+def test_mirrored_and_shortened_pokes_turn_the_object_the_same_way():
+    from stages.poking_policy import candidate_pokes
+
+    corners = np.array([[0, 0], [2, 0], [2, 1], [0, 1.0]])
+    g = poke_start_end(corners, 0.5, 0.5)
+    cands = dict(candidate_pokes(g, corners, (0.5,)))
+    assert list(cands) == ["algorithm1", "mirrored", "algorithm1-x0.5", "mirrored-x0.5"]
+    centre = corners.mean(0)
+    for mode, c in cands.items():
+        lever = c.contact - centre
+        assert lever[0] * c.direction[1] - lever[1] * c.direction[0] < 0, mode  # clockwise
+    m = cands["mirrored"]
+    assert np.allclose(m.start, 2 * centre - g.start) and np.allclose(m.end, 2 * centre - g.end)
+    short = cands["algorithm1-x0.5"]
+    assert np.allclose(short.start, g.start) and np.allclose(short.end, g.contact + 0.5 * (g.end - g.contact))
+
+
+def test_obstacles_are_extended_to_their_unseen_far_side():
+    from stages.poking_policy import obstacle_boxes
+
+    # a cylinder 7 cm wide of which the camera (at +x) saw only the front 3 cm
+    seen = np.array([[0.50, -0.035], [0.53, -0.035], [0.53, 0.035], [0.50, 0.035]])
+    out = obstacle_boxes({0: seen, 1: seen + [0, 0.3]}, np.array([1.1, 0.0, 0.6]), keep=1)
+    xs = out[0][:, 0]
+    assert xs.min() == pytest.approx(0.46, abs=0.002) and xs.max() == pytest.approx(0.53, abs=0.002)
+    assert np.allclose(out[1], seen + [0, 0.3])  # the poked proposal itself is left alone
