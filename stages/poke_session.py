@@ -175,7 +175,8 @@ def run_poking(ctx) -> None:
                 for mode, g in candidate_pokes(geom, st.proposal.corners, poking.shortened_pokes):
                     s3 = np.r_[g.start, _plane_z(plane, g.start) + poking.tool_height_m]
                     e3 = np.r_[g.end, _plane_z(plane, g.end) + poking.tool_height_m]
-                    ok, why = _check_poke(arm, st, states, s3, e3, plane, pp, poking, scene, ready, world.T_world_cam)
+                    ok, why = _check_poke(arm, st, states, s3, e3, plane, pp, poking, scene, ready, world.T_world_cam,
+                                          g.contact)
                     if ok:
                         chosen = (mode, g, s3, e3)
                         break
@@ -212,10 +213,7 @@ def run_poking(ctx) -> None:
                     st.stopped += 1
                     ctx.log.warning("proposal %d poke %d: %s", pid, it, exc)
                 world.settle(poking.settle_s)
-                reached = T_world_base @ arm.tool_pose()
-                lift = reached.copy()
-                lift[2, 3] += poking.approach_height_m - poking.tool_height_m
-                arm.move_linear(T_world_base_inv @ lift, poking.lift_speed, poking.linear_accel)
+                _lift_clear(arm, T_world_base, s3, poking, ctx.log)
                 rec.stop()
                 writer.write_poke_event(session.stamp_ns(), {**event, "phase": "end", "protective_stop": stopped})
                 arm.move_joints(home, poking.joint_speed, poking.joint_accel)
@@ -270,6 +268,29 @@ def run_poking(ctx) -> None:
     })
 
 
+def _lift_clear(arm, T_world_base: np.ndarray, start: np.ndarray, poking: PokingParams, log) -> None:
+    """Lift the tool to the approach height. If it is wedged (a protective stop on the way
+    up), back off towards the poke's start point first, as an operator would."""
+    T_base_world = np.linalg.inv(T_world_base)
+    for attempt in range(3):
+        here = T_world_base @ arm.tool_pose()
+        try:
+            if attempt:
+                back = here.copy()
+                away = start[:2] - here[:2, 3]
+                back[:2, 3] += away / max(np.linalg.norm(away), 1e-9) * min(0.03, np.linalg.norm(away))
+                back[2, 3] += 0.005
+                arm.move_linear(T_base_world @ back, poking.push_speed, poking.linear_accel)
+                here = T_world_base @ arm.tool_pose()
+            lift = here.copy()
+            lift[2, 3] = start[2] + poking.approach_height_m - poking.tool_height_m
+            arm.move_linear(T_base_world @ lift, poking.lift_speed, poking.linear_accel)
+            return
+        except RobotError as exc:
+            log.warning("lifting the tool: %s; backing off", exc)
+    raise RobotError("the tool stays wedged after a poke: it could not be lifted clear after backing off twice")
+
+
 def _save_poke_preview(path: Path, rgb, boxes: list[Proposal], camera, T_world_cam, arrow) -> None:
     """The frame after a poke with the box before (id) and after (id + 1 colour), and the poke."""
     import imageio.v3 as iio
@@ -298,7 +319,7 @@ def _accumulated_yaw(log: list[dict], proposal_objects: dict[int, str | None]) -
 
 def _check_poke(arm, st: ProposalState, states: dict[int, ProposalState], s3, e3, plane: Plane,
                 pp: ProposalParams, poking: PokingParams, scene: SceneParams, ready_q,
-                T_world_cam: np.ndarray) -> tuple[bool, str]:
+                T_world_cam: np.ndarray, contact: np.ndarray | None = None) -> tuple[bool, str]:
     """Safety of one poke: table, other proposals, and the arm's reach along the path."""
     lo, hi = np.array(pp.region_min), np.array(pp.region_max)
     if not inside_region(np.array([s3, e3]), lo, hi):
@@ -308,7 +329,7 @@ def _check_poke(arm, st: ProposalState, states: dict[int, ProposalState], s3, e3
     heights = {pid: s.proposal.height_m for pid, s in states.items() if not s.pruned}
     free_length = scene.robot.pusher.length_m + poking.tool_height_m
     ok, why = check_path_clear(s3[:2], e3[:2], st.proposal.id, boxes, heights, scene.robot.pusher.radius_m,
-                               free_length, poking)
+                               free_length, poking, contact)
     if not ok:
         return False, why
     from stages.sim_session import robot_base_in_world

@@ -67,6 +67,15 @@ def candidate_pokes(g: PokeGeometry, corners: np.ndarray, shortened: tuple[float
     """Pokes to try in order: Algorithm 1's, its mirror image, then both with the push
     shortened (the end point moved towards the contact point)."""
     base = [("algorithm1", g), ("mirrored", mirrored(g, corners))]
+    corners = np.asarray(corners, dtype=float)[:, :2]
+    sides = np.linalg.norm(corners - np.roll(corners, 1, axis=0), axis=1)
+    if sides.max() < 1.3 * sides.min():  # nearly square: the other pair of sides is as good
+        c = corners.mean(axis=0)
+        turned = (corners - c) @ np.array([[0.0, 1.0], [-1.0, 0.0]]) + c
+        length = np.linalg.norm(g.p2 - g.p1)
+        t = poke_start_end(turned, np.linalg.norm(g.start - g.contact) / length,
+                           np.linalg.norm(g.end - g.contact) / length)
+        base += [("turned", t), ("turned-mirrored", mirrored(t, turned))]
     out = list(base)
     for f in shortened:
         for mode, b in base:
@@ -170,7 +179,7 @@ def _segments_intersect(a, b, c, d) -> bool:
 
 def check_path_clear(start: np.ndarray, end: np.ndarray, target: int, boxes: dict[int, np.ndarray],
                      heights: dict[int, float], tool_radius: float, pusher_free_length: float,
-                     params: PokingParams) -> tuple[bool, str]:
+                     params: PokingParams, contact: np.ndarray | None = None) -> tuple[bool, str]:
     """Whether the tool, descending at ``start``, pushing to ``end`` and rising there, keeps
     clear of every proposal but ``target`` (bird's-eye-view boxes, heights above the plane)."""
     if _point_in_box(start, boxes[target]) or _segment_box_distance(start, start, boxes[target]) < tool_radius:
@@ -184,7 +193,19 @@ def check_path_clear(start: np.ndarray, end: np.ndarray, target: int, boxes: dic
         dist = _segment_box_distance(start, end, corners)
         if dist < clearance:
             return False, f"the poke path passes {dist * 100:.1f} cm from proposal {pid} (needs {clearance * 100:.1f} cm)"
+    if contact is not None:
+        # the pushed object travels about as far as the tool goes past the contact point
+        moved = np.asarray(boxes[target]) + (np.asarray(end) - np.asarray(contact))
+        for pid, corners in boxes.items():
+            if pid != target and _boxes_distance(moved, corners) < params.safety_margin_m:
+                return False, f"the poke would push proposal {target} into proposal {pid}"
     return True, ""
+
+
+def _boxes_distance(a: np.ndarray, b: np.ndarray) -> float:
+    """Smallest distance (m) between two convex boxes (4, 2) (0 when they overlap)."""
+    return min(min(_segment_box_distance(a[i], a[(i + 1) % 4], b) for i in range(4)),
+               min(_segment_box_distance(b[i], b[(i + 1) % 4], a) for i in range(4)))
 
 
 def inside_region(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> bool:

@@ -147,3 +147,15 @@ def test_obstacles_are_extended_to_their_unseen_far_side():
     xs = out[0][:, 0]
     assert xs.min() == pytest.approx(0.46, abs=0.002) and xs.max() == pytest.approx(0.53, abs=0.002)
     assert np.allclose(out[1], seen + [0, 0.3])  # the poked proposal itself is left alone
+
+
+def test_path_check_rejects_pushing_the_object_into_another():
+    target = np.array([[0.4, -0.05], [0.5, -0.05], [0.5, 0.05], [0.4, 0.05]])
+    other = target + [0.0, 0.13]  # 3 cm beyond the target's far side
+    boxes, heights = {0: target, 1: other}, {0: 0.06, 1: 0.06}
+    params = PokingParams()
+    start, contact = np.array([0.47, -0.09]), np.array([0.47, -0.05])
+    ok, _ = check_path_clear(start, np.array([0.47, -0.04]), 0, boxes, heights, 0.012, 0.175, params, contact)
+    assert ok
+    ok, why = check_path_clear(start, np.array([0.47, 0.03]), 0, boxes, heights, 0.012, 0.175, params, contact)
+    assert not ok and "push proposal 0 into proposal 1" in why
