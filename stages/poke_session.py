@@ -201,7 +201,19 @@ def run_poking(ctx) -> None:
                 q_above, _, _ = arm.inverse_kinematics(above, ready)
                 rec.watch = [n for n in world.objects if n != target_name]  # counted until the arm is home
                 arm.move_joints(q_above, poking.joint_speed, poking.joint_accel)
-                arm.move_linear(T_world_base_inv @ _tool_pose(s3), poking.approach_speed, poking.linear_accel)
+                try:
+                    arm.move_linear(T_world_base_inv @ _tool_pose(s3), poking.approach_speed, poking.linear_accel)
+                except RobotError as exc:  # the descent met something the boxes did not show
+                    why = f"the tool's descent to the start point was stopped: {exc}"
+                    ctx.log.warning("proposal %d poke %d skipped: %s", pid, it, why)
+                    st.skipped += 1
+                    writer.write_poke_event(session.stamp_ns(), {**event, "phase": "skipped", "reason": why})
+                    log.append({**event, "status": "skipped", "reason": why})
+                    _lift_clear(arm, T_world_base, s3, poking, ctx.log)
+                    arm.move_joints(home, poking.joint_speed, poking.joint_accel)
+                    rec.watch = []
+                    before = rec.capture()
+                    break
                 writer.write_poke_event(session.stamp_ns(), {**event, "phase": "start"})
                 rec.start()
                 stopped = False
@@ -324,12 +336,13 @@ def _check_poke(arm, st: ProposalState, states: dict[int, ProposalState], s3, e3
     lo, hi = np.array(pp.region_min), np.array(pp.region_max)
     if not inside_region(np.array([s3, e3]), lo, hi):
         return False, "the poke leaves the table region (proposals.region_min/max)"
-    boxes = obstacle_boxes({pid: s.proposal.corners for pid, s in states.items() if not s.pruned},
-                           T_world_cam[:3, 3], keep=st.proposal.id)
+    seen = {pid: s.proposal.corners for pid, s in states.items() if not s.pruned}
+    boxes = obstacle_boxes(seen, T_world_cam[:3, 3], keep=st.proposal.id)
+    own_extent = obstacle_boxes(seen, T_world_cam[:3, 3], keep=-1)[st.proposal.id]
     heights = {pid: s.proposal.height_m for pid, s in states.items() if not s.pruned}
     free_length = scene.robot.pusher.length_m + poking.tool_height_m
     ok, why = check_path_clear(s3[:2], e3[:2], st.proposal.id, boxes, heights, scene.robot.pusher.radius_m,
-                               free_length, poking, contact)
+                               free_length, poking, contact, own_extent)
     if not ok:
         return False, why
     from stages.sim_session import robot_base_in_world

@@ -179,10 +179,12 @@ def _segments_intersect(a, b, c, d) -> bool:
 
 def check_path_clear(start: np.ndarray, end: np.ndarray, target: int, boxes: dict[int, np.ndarray],
                      heights: dict[int, float], tool_radius: float, pusher_free_length: float,
-                     params: PokingParams, contact: np.ndarray | None = None) -> tuple[bool, str]:
+                     params: PokingParams, contact: np.ndarray | None = None,
+                     target_extent: np.ndarray | None = None) -> tuple[bool, str]:
     """Whether the tool, descending at ``start``, pushing to ``end`` and rising there, keeps
     clear of every proposal but ``target`` (bird's-eye-view boxes, heights above the plane)."""
-    if _point_in_box(start, boxes[target]) or _segment_box_distance(start, start, boxes[target]) < tool_radius:
+    own = boxes[target] if target_extent is None else target_extent  # incl. its unseen far side
+    if _point_in_box(start, own) or _segment_box_distance(start, start, own) < tool_radius:
         return False, f"the start point lies on proposal {target} itself"
     for pid, corners in boxes.items():
         if pid == target:
