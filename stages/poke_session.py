@@ -336,10 +336,10 @@ def _check_poke(arm, st: ProposalState, states: dict[int, ProposalState], s3, e3
     lo, hi = np.array(pp.region_min), np.array(pp.region_max)
     if not inside_region(np.array([s3, e3]), lo, hi):
         return False, "the poke leaves the table region (proposals.region_min/max)"
-    seen = {pid: s.proposal.corners for pid, s in states.items() if not s.pruned}
+    seen = {pid: s.proposal.corners for pid, s in states.items()}  # pruned ones are still in the way
     boxes = obstacle_boxes(seen, T_world_cam[:3, 3], keep=st.proposal.id)
     own_extent = obstacle_boxes(seen, T_world_cam[:3, 3], keep=-1)[st.proposal.id]
-    heights = {pid: s.proposal.height_m for pid, s in states.items() if not s.pruned}
+    heights = {pid: s.proposal.height_m for pid, s in states.items()}
     free_length = scene.robot.pusher.length_m + poking.tool_height_m
     ok, why = check_path_clear(s3[:2], e3[:2], st.proposal.id, boxes, heights, scene.robot.pusher.radius_m,
                                free_length, poking, contact, own_extent)

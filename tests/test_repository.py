@@ -47,3 +47,11 @@ def test_importing_stage_declarations_stays_light():
     proc = subprocess.run([sys.executable, "-c", code, str(REPO)], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip() == ""
+
+
+def test_every_config_variant_validates(tmp_path):
+    variants = sorted(p for p in (REPO / "configs").rglob("*.yaml") if p.name != "default.yaml")
+    assert variants
+    for path in variants:
+        proc = _poke_repo(tmp_path, "config", "-c", str(path.relative_to(REPO)))
+        assert proc.returncode == 0, f"{path}: {proc.stderr}"
