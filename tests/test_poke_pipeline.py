@@ -131,3 +131,61 @@ def test_ground_truth_is_read_by_evaluation_stages_only():
             reads_gt = ref.stage == "poke" and ref.output in (None, "gt")
             if reads_gt:
                 assert stage.name.startswith("evaluate"), f"stage '{stage.name}' input '{local}' reads poke's ground truth"
+
+
+@pytest.mark.slow
+def test_robot_masks_match_the_simulators_segmentation_of_the_arm(tiny_store):
+    import imageio.v3 as iio
+
+    _poke(tiny_store, "run", "robot_masks", *TINY, "-s", "robot_masks.dilation_px=0")
+    masks = Path(_show(tiny_store, "robot_masks")["path"]) / "masks"
+    gt = Path(_show(tiny_store, "poke")["path"]) / "gt" / "segmentation"
+    files = sorted(masks.glob("*.png"))
+    assert len(files) == _show(tiny_store, "poke")["metrics"]["frames"]
+    tp = fp = fn = 0
+    for f in files:
+        ours, truth = iio.imread(f) > 0, iio.imread(gt / f.name) == 255
+        tp, fp, fn = tp + (ours & truth).sum(), fp + (ours & ~truth).sum(), fn + (~ours & truth).sum()
+    assert tp > 1000
+    assert tp / (tp + fn) > 0.99  # every arm pixel is masked
+    assert tp / (tp + fp) > 0.95  # the rest: arm parts hidden behind the object
+
+
+@pytest.mark.slow
+def test_flow_is_stored_per_pair_and_quiet_on_the_static_background(tiny_store):
+    import imageio.v3 as iio
+    import numpy as np
+
+    from stages.flow import load_flow
+
+    _poke(tiny_store, "run", "flow", *TINY)
+    m = _show(tiny_store, "flow")
+    folder = Path(m["path"]) / "flow"
+    pairs = json.loads((folder / "pairs.json").read_text())["pairs"]
+    frames = _show(tiny_store, "poke")["metrics"]["frames"]
+    assert len(pairs) == frames - 1 and pairs[0]["from"] == 0 and pairs[-1]["to"] == frames - 1
+    gt = Path(_show(tiny_store, "poke")["path"]) / "gt" / "segmentation"
+    moving_seen = False
+    for pair in pairs:
+        f = load_flow(folder, pair["from"])
+        assert f.shape == (160, 320, 2)
+        a, b = iio.imread(gt / f"{pair['from']:06d}.png"), iio.imread(gt / f"{pair['to']:06d}.png")
+        background = (a == 0) & (b == 0)
+        norm = np.linalg.norm(f, axis=2)
+        assert np.median(norm[background]) < 0.3
+        obj = (a == 1) & (b == 1)
+        moving_seen |= bool(obj.sum() > 50 and np.median(norm[obj]) > 0.5)
+    assert moving_seen  # the poked box moves in some pair
+
+
+def test_dis_flow_recovers_a_known_shift():
+    import numpy as np
+
+    from stages.object_models import procedural_texture
+    from stages.optical_flow import dis_flow
+
+    img = procedural_texture(3, 256)
+    shifted = np.roll(img, (2, 3), axis=(0, 1))  # 3 px right, 2 px down
+    f = dis_flow(img, shifted)
+    inner = f[20:-20, 20:-20]
+    assert np.allclose(np.median(inner.reshape(-1, 2), axis=0), [3, 2], atol=0.1)

@@ -1,0 +1,60 @@
+"""Stage ``robot_masks``: where the arm and its tool are in every recorded frame.
+
+The arm's URDF (with the pusher) is posed at each frame's recorded joint states, placed at
+the recorded ``/tf_static`` base pose, and rendered from the recorded camera pose with
+pybullet's headless renderer; the mask is dilated by a margin. Only the recording and the
+URDF named in the config are used, so a real robot's bag works the same way.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from pipeline import Stage
+from stages.robot.ur5_model import UR5_URDF, PusherParams
+
+
+@dataclass
+class RobotMaskParams:
+    urdf: str = UR5_URDF  # absolute, or relative to example-robot-data's share folder
+    pusher: PusherParams = field(default_factory=PusherParams)  # the tool on tool0
+    base_frame: str = "base_link"  # the /tf_static frame of the URDF's root link
+    dilation_px: int = 4
+
+
+def run(ctx) -> None:
+    import imageio.v3 as iio
+    import numpy as np
+
+    from stages.recording import Recording
+    from stages.robot.ur5_model import write_robot_urdf
+    from stages.robot_renderer import RobotRenderer
+
+    p: RobotMaskParams = ctx.params.robot_masks
+    rec = Recording(ctx.inputs["recording"], require=("color", "depth", "camera_info", "tf_static", "joint_states"))
+    urdf = write_robot_urdf(ctx.workdir / "robot" / "robot.urdf", p.pusher, p.urdf)
+    width, height = rec.image_size
+    out = ctx.outputs["masks"]
+    out.mkdir()
+    fractions = []
+    with RobotRenderer(urdf, rec.transform("world", p.base_frame), rec.K, width, height, rec.T_world_cam) as renderer:
+        names, stamps, positions = rec.joint_states()
+        for i, stamp in ctx.progress(list(enumerate(rec.stamps_ns())), desc="robot masks", unit="frame"):
+            k = int(np.searchsorted(stamps, stamp, side="right")) - 1
+            if k < 0:
+                raise ValueError(f"{ctx.inputs['recording']}: frame {i} comes before the first /joint_states message")
+            mask = renderer.mask(dict(zip(names, positions[k])), p.dilation_px)
+            iio.imwrite(out / f"{i:06d}.png", (mask * 255).astype(np.uint8))
+            fractions.append(float(mask.mean()))
+    ctx.metrics["frames"] = len(fractions)
+    ctx.metrics["mean_mask_fraction"] = float(np.mean(fractions)) if fractions else 0.0
+
+
+STAGE = Stage(
+    name="robot_masks",
+    run=run,
+    inputs={"recording": "poke.recording"},
+    params={"robot_masks": RobotMaskParams},
+    outputs={"masks": "masks"},
+    description="per-frame masks of the arm and tool, rendered from the URDF at the recorded joint states",
+)
