@@ -194,17 +194,6 @@ class TrackFrame:
     tool_xyz: np.ndarray | None = None
 
 
-def _tool_pixels(depth: np.ndarray, camera: PinholeCamera, T_world_cam: np.ndarray, tool_xyz, radius: float) -> np.ndarray:
-    """Pixels (H, W) bool whose 3D point lies within ``radius`` of the pusher's vertical axis."""
-    if tool_xyz is None:
-        return np.zeros(depth.shape, dtype=bool)
-    pts, uv = world_points(depth, camera, T_world_cam)
-    near = np.linalg.norm(pts[:, :2] - np.asarray(tool_xyz)[:2], axis=1) < radius
-    mask = np.zeros(depth.shape, dtype=bool)
-    mask[uv[near, 1], uv[near, 0]] = True
-    return mask
-
-
 def track_proposal(proposal: Proposal, frames: list[TrackFrame], camera: PinholeCamera, T_world_cam: np.ndarray,
                    plane: Plane, proposal_params: ProposalParams, params: TrackParams,
                    tool_radius: float = 0.03) -> TrackResult:

@@ -159,7 +159,6 @@ def run_poking(ctx) -> None:
         ctx.log.info("poking order: %s", order)
         home = np.array(scene.robot.home_q)
         ready = np.array(scene.robot.ready_q)
-        yaw_before = {}
         arrows = []
         total = len(order) * poking.iterations
         bar = ctx.progress(total=total, desc="pokes", unit="poke")
