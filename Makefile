@@ -25,7 +25,7 @@ test-fast: setup
 # whatever DAG there is, and says so.
 reconstruct: setup
 	@if $(POKE) dag --has evaluate; then \
-		$(POKE) run evaluate $(ARGS); \
+		$(POKE) run evaluate $(ARGS) && cat "$$($(POKE) show evaluate --path)"/tables/*.md; \
 	else \
 		echo "make reconstruct: no 'evaluate' stage yet; running the whole DAG that exists:"; \
 		$(POKE) run $(ARGS); \

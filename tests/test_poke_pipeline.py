@@ -189,3 +189,20 @@ def test_dis_flow_recovers_a_known_shift():
     f = dis_flow(img, shifted)
     inner = f[20:-20, 20:-20]
     assert np.allclose(np.median(inner.reshape(-1, 2), axis=0), [3, 2], atol=0.1)
+
+
+@pytest.mark.slow
+def test_initial_masks_and_poses_are_scored_against_ground_truth(tiny_store):
+    _poke(tiny_store, "run", "evaluate", *TINY)
+    frames = _show(tiny_store, "frames")["metrics"]
+    assert 0 < frames["kept"] < frames["total"]
+    init = _show(tiny_store, "evaluate")["metrics"]["init"]["objects"]
+    assert set(init) == {"box"}
+    box = init["box"]
+    assert box["mask_iou"] > 0.5
+    assert box["trans_mean_cm"] < 2.0 and box["rot_mean_deg"] < 15.0
+    poses = Path(_show(tiny_store, "pose_init")["path"]) / "poses"
+    tum = (poses / "object_0.tum").read_text().splitlines()
+    assert len(tum) == _show(tiny_store, "poke")["metrics"]["frames"] and len(tum[0].split()) == 8
+    table = (Path(_show(tiny_store, "evaluate")["path"]) / "tables" / "init.md").read_text()
+    assert "| box |" in table

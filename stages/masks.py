@@ -1,0 +1,138 @@
+"""Stage ``masks``: initial per-object masks from optical flow.
+
+In each kept frame, the pixels whose flow norm exceeds the threshold (towards the next
+frame, and carried over from the previous one), minus the robot mask, closed and
+hole-filled, split into connected components. Components belong to the object being poked
+at that moment (the poke events name its proposal): the largest one, and any that overlap
+that object's mask in the previous frame. Label PNGs: 0 = none, k + 1 = proposal k.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from pipeline import Stage
+
+
+@dataclass
+class MaskParams:
+    flow_threshold_px: float = 1.0
+    min_component_px: int = 60
+    close_px: int = 3
+    robot_margin_px: int = 6  # extra dilation of the robot mask: flow bleeds past the arm's edge
+    min_height_m: float = 0.006  # pixels on the table plane (or below) are not the object
+    max_height_m: float = 0.35
+
+
+def poke_windows(events: list[dict]) -> list[tuple[int, int, int]]:
+    """(proposal, start stamp, end stamp) of every executed poke, from the poke events."""
+    out, open_ = [], {}
+    for e in events:
+        if e.get("phase") == "start":
+            open_[e["proposal"]] = e["stamp_ns"]
+        elif e.get("phase") == "end" and e["proposal"] in open_:
+            out.append((e["proposal"], open_.pop(e["proposal"]), e["stamp_ns"]))
+    return out
+
+
+def moving_mask(flow_out, flow_in, threshold: float):
+    """(H, W) bool: pixels of a frame moving towards the next frame (``flow_out``) or reached
+    by moving pixels of the previous frame (``flow_in``, splatted forward)."""
+    import numpy as np
+
+    mask = np.zeros((flow_out if flow_out is not None else flow_in).shape[:2], dtype=bool)
+    if flow_out is not None:
+        mask |= np.linalg.norm(flow_out, axis=2) > threshold
+    if flow_in is not None:
+        h, w = mask.shape
+        v, u = np.nonzero(np.linalg.norm(flow_in, axis=2) > threshold)
+        ut = np.rint(u + flow_in[v, u, 0]).astype(int)
+        vt = np.rint(v + flow_in[v, u, 1]).astype(int)
+        ok = (ut >= 0) & (ut < w) & (vt >= 0) & (vt < h)
+        mask[vt[ok], ut[ok]] = True
+    return mask
+
+
+def clean_mask(mask, close_px: int):
+    """Morphological closing, then holes filled."""
+    import cv2
+    import numpy as np
+    from scipy.ndimage import binary_fill_holes
+
+    k = 2 * close_px + 1
+    closed = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
+    return binary_fill_holes(closed > 0)
+
+
+def run(ctx) -> None:
+    import json
+    from pathlib import Path
+
+    import cv2
+    import imageio.v3 as iio
+    import numpy as np
+
+    from stages.flow import load_flow
+    from stages.recording import Recording
+
+    p: MaskParams = ctx.params.masks
+    rec = Recording(ctx.inputs["recording"])
+    stamps = rec.stamps_ns()
+    windows = poke_windows(rec.poke_events())
+    kept = json.loads(Path(ctx.inputs["frames"]).read_text())["kept"]
+    flow_dir, robot_dir = ctx.inputs["flow"], ctx.inputs["robot_masks"]
+    n = len(stamps)
+    out = ctx.outputs["masks"]
+    out.mkdir()
+    from stages.camera import PinholeCamera
+    from stages.discovery import ProposalParams, fit_plane, world_points
+
+    cam = PinholeCamera(rec.K, *rec.image_size)
+    pts0, uv0 = world_points(rec.frame(0).depth.astype(np.float64), cam, rec.T_world_cam)
+    plane, _ = fit_plane(pts0, uv0, ProposalParams())
+    k = 2 * p.robot_margin_px + 1
+    margin = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
+    previous: dict[int, np.ndarray] = {}
+    counts: dict[int, int] = {}
+    for t in ctx.progress(kept, desc="masks", unit="frame"):
+        owner = next((pid for pid, a, b in windows if a <= stamps[t] <= b), None)
+        labels = np.zeros((rec.image_size[1], rec.image_size[0]), dtype=np.uint8)
+        if owner is not None:
+            f_out = load_flow(flow_dir, t) if t + 1 < n else None
+            f_in = load_flow(flow_dir, t - 1) if t > 0 else None
+            arm = cv2.dilate((iio.imread(robot_dir / f"{t:06d}.png") > 0).astype(np.uint8), margin) > 0
+            pts, uv = world_points(rec.frame(t).depth.astype(np.float64), cam, rec.T_world_cam)
+            h = plane.height(pts)
+            above = np.zeros(arm.shape, dtype=bool)
+            ok = (h > p.min_height_m) & (h < p.max_height_m)
+            above[uv[ok, 1], uv[ok, 0]] = True
+            m = clean_mask(moving_mask(f_out, f_in, p.flow_threshold_px) & ~arm & above, p.close_px) & ~arm & above
+            count, comp, stats, _ = cv2.connectedComponentsWithStats(m.astype(np.uint8), connectivity=8)
+            sizes = stats[1:, cv2.CC_STAT_AREA]
+            keep = np.zeros(m.shape, dtype=bool)
+            if len(sizes) and sizes.max() >= p.min_component_px:
+                largest = 1 + int(np.argmax(sizes))
+                for c in range(1, count):
+                    if stats[c, cv2.CC_STAT_AREA] < p.min_component_px:
+                        continue
+                    part = comp == c
+                    if c == largest or (owner in previous and (part & previous[owner]).any()):
+                        keep |= part
+            if keep.any():
+                labels[keep] = owner + 1
+                previous[owner] = keep
+                counts[owner] = counts.get(owner, 0) + 1
+        iio.imwrite(out / f"{t:06d}.png", labels)
+    ctx.metrics["frames"] = len(kept)
+    ctx.metrics["frames_with_mask"] = {str(k): v for k, v in sorted(counts.items())}
+
+
+STAGE = Stage(
+    name="masks",
+    run=run,
+    inputs={"recording": "poke.recording", "flow": "flow.flow", "frames": "frames.frames",
+            "robot_masks": "robot_masks.masks"},
+    params={"masks": MaskParams},
+    outputs={"masks": "masks"},
+    description="initial per-object masks: moving pixels minus the robot, split by the poke events",
+)

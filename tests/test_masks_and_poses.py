@@ -1,0 +1,87 @@
+"""Frame selection, mask splitting, pose metrics: unit tests on synthetic data."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from stages.frames import select_frames
+from stages.geometry import make_transform, rotation_about_z
+from stages.masks import clean_mask, moving_mask, poke_windows
+from stages.metrics import accumulated_iou, relative_pose_errors
+from stages.registration import icp, kabsch, ransac_rigid
+
+
+def test_frame_selection_keeps_moving_frames_and_says_why_others_go():
+    kept, dropped = select_frames([0, 500, 800, 20, 0, 300], 150)
+    assert kept == [0, 2, 3, 6]
+    assert [d["frame"] for d in dropped] == [1, 4, 5]
+    assert "20 moving pixels" in dropped[1]["reason"]
+
+
+def test_poke_windows_pair_start_and_end_events():
+    events = [
+        {"phase": "start", "proposal": 2, "stamp_ns": 10}, {"phase": "end", "proposal": 2, "stamp_ns": 20},
+        {"phase": "skipped", "proposal": 1, "stamp_ns": 25},
+        {"phase": "start", "proposal": 0, "stamp_ns": 30}, {"phase": "end", "proposal": 0, "stamp_ns": 45},
+    ]
+    assert poke_windows(events) == [(2, 10, 20), (0, 30, 45)]
+
+
+def test_moving_mask_splits_two_moving_blobs():
+    import cv2
+
+    flow = np.zeros((60, 80, 2), dtype=np.float32)
+    flow[10:20, 10:20] = (3.0, 0.0)  # blob A moves right
+    flow[40:50, 50:65] = (0.0, -2.0)  # blob B moves up
+    m = clean_mask(moving_mask(flow, None, 1.0), 1)
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(m.astype(np.uint8))
+    assert count == 3
+    assert sorted(stats[1:, cv2.CC_STAT_AREA]) == [100, 150]
+    # a blob seen moving into a frame is marked where it arrives
+    arrived = moving_mask(None, flow, 1.0)
+    assert arrived[15, 22] and not arrived[15, 10]
+
+
+def test_kabsch_and_ransac_recover_a_motion_with_outliers():
+    rng = np.random.default_rng(0)
+    T = make_transform(rotation_about_z(0.3), [0.05, -0.02, 0.01])
+    src = rng.uniform(-0.05, 0.05, (200, 3))
+    dst = src @ T[:3, :3].T + T[:3, 3]
+    assert np.allclose(kabsch(src, dst), T, atol=1e-9)
+    dst_noisy = dst + rng.normal(0, 0.0005, dst.shape)
+    dst_noisy[:40] += rng.uniform(-0.1, 0.1, (40, 3))  # 20% outliers
+    est, inl = ransac_rigid(src, dst_noisy, 0.004, rng=np.random.default_rng(1))
+    assert inl[40:].mean() > 0.95 and inl[:40].mean() < 0.2
+    assert np.allclose(est, T, atol=2e-3)
+
+
+def test_icp_recovers_a_known_motion():
+    import trimesh
+
+    mesh = trimesh.creation.box(extents=[0.1, 0.06, 0.04])
+    pts = trimesh.sample.sample_surface(mesh, 3000, seed=0)[0]
+    T = make_transform(rotation_about_z(0.08), [0.006, -0.004, 0.0])
+    moved = pts @ T[:3, :3].T + T[:3, 3]
+    est, fitness, rmse = icp(pts, moved, np.eye(4), 0.02, point_to_plane=True)
+    assert fitness > 0.95 and rmse < 1e-3
+    assert np.allclose(est, T, atol=2e-3)
+
+
+def test_relative_pose_errors_ignore_where_each_side_puts_its_origin():
+    gt = [make_transform(rotation_about_z(a), [0.5 + a * 0.1, 0.0, 0.03]) for a in np.linspace(0, 1, 5)]
+    offset = make_transform(None, [0.02, 0.01, 0.0])  # the estimate's origin sits elsewhere on the object
+    est = [T @ offset for T in gt]
+    rot, trans = relative_pose_errors(est, gt)
+    assert np.allclose(rot, 0, atol=1e-6) and np.allclose(trans, 0, atol=1e-6)
+    bad = [T @ make_transform(rotation_about_z(np.radians(5)), None) if i == 2 else T for i, T in enumerate(est)]
+    rot, trans = relative_pose_errors(bad, gt)
+    assert rot[2] == pytest.approx(5.0, abs=1e-6) and rot[[0, 1, 3, 4]].max() < 1e-6
+
+
+def test_accumulated_iou():
+    a = np.zeros((10, 10), bool)
+    b = np.zeros((10, 10), bool)
+    a[:5] = True
+    b[2:7] = True
+    assert accumulated_iou([(a, b), (a, a)]) == pytest.approx((30 + 50) / (70 + 50))
