@@ -22,6 +22,10 @@ class MaskParams:
     robot_margin_px: int = 6  # extra dilation of the robot mask: flow bleeds past the arm's edge
     min_height_m: float = 0.006  # pixels on the table plane (or below) are not the object
     max_height_m: float = 0.35
+    # complete each flow mask with the above-table region it lies in (slow-moving or
+    # textureless parts of the object have little flow); needs this share of the region
+    complete_with_depth: bool = True
+    completion_overlap: float = 0.1
 
 
 def poke_windows(events: list[dict]) -> list[tuple[int, int, int]]:
@@ -62,6 +66,21 @@ def clean_mask(mask, close_px: int):
     k = 2 * close_px + 1
     closed = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
     return binary_fill_holes(closed > 0)
+
+
+def complete_with_regions(mask, regions, min_overlap: float):
+    """``mask`` plus every connected component of ``regions`` (both (H, W) bool) that the
+    mask covers by at least ``min_overlap`` of its area."""
+    import cv2
+    import numpy as np
+
+    count, comp, stats, _ = cv2.connectedComponentsWithStats(regions.astype(np.uint8), connectivity=8)
+    if count <= 1:
+        return mask
+    covered = np.bincount(comp[mask], minlength=count)
+    area = stats[:, cv2.CC_STAT_AREA]
+    take = (covered >= min_overlap * area) & (np.arange(count) > 0)
+    return mask | take[comp]
 
 
 def run(ctx) -> None:
@@ -107,6 +126,8 @@ def run(ctx) -> None:
             ok = (h > p.min_height_m) & (h < p.max_height_m)
             above[uv[ok, 1], uv[ok, 0]] = True
             m = clean_mask(moving_mask(f_out, f_in, p.flow_threshold_px) & ~arm & above, p.close_px) & ~arm & above
+            if p.complete_with_depth:
+                m = complete_with_regions(m, above & ~arm, p.completion_overlap)
             count, comp, stats, _ = cv2.connectedComponentsWithStats(m.astype(np.uint8), connectivity=8)
             sizes = stats[1:, cv2.CC_STAT_AREA]
             keep = np.zeros(m.shape, dtype=bool)

@@ -17,7 +17,7 @@ from pipeline import Stage
 
 @dataclass
 class PoseInitParams:
-    ransac_threshold_m: float = 0.008
+    ransac_threshold_m: float = 0.003
     icp_distance_m: float = 0.008
     min_correspondences: int = 30
     max_step_translation_m: float = 0.03  # a larger step between two frames is rejected
