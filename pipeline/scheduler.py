@@ -12,7 +12,6 @@ import concurrent.futures as cf
 import sys
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Callable, Iterable
 
 from pipeline.config import ResolvedConfig

@@ -36,7 +36,7 @@ def run(ctx) -> None:
     label_of_name = {o["name"]: o["label"] for o in gt["objects"]}
     seg = {t: iio.imread(gt_dir / "segmentation" / f"{t:06d}.png") for t in kept}
     ours = {t: iio.imread(masks_dir / f"{t:06d}.png") for t in kept}
-    results, lines = {}, []
+    results = {}
     for obj, track in sorted(est.items(), key=lambda kv: int(kv[0])):
         k = int(obj) + 1
         frames = [t for t in kept if (ours[t] == k).any()]

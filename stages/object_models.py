@@ -9,7 +9,6 @@ ground-truth model the evaluation compares reconstructions with.
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -123,7 +122,6 @@ def load_spec_mesh(spec: ObjectSpec):
 def prepare_object(spec: ObjectSpec, out_dir: Path) -> PreparedObject:
     """Write ``<out_dir>/<name>/{model.obj, model.mtl, texture.png, model.urdf}``."""
     import trimesh
-    from PIL import Image
 
     d = Path(out_dir) / spec.name
     d.mkdir(parents=True, exist_ok=True)

@@ -46,7 +46,6 @@ class PybulletArm(RobotArm):
         infos = [self.p.getJointInfo(self.body, j, physicsClientId=world.cid) for j in self.joints]
         self.lower = np.array([i[8] for i in infos])
         self.upper = np.array([i[9] for i in infos])
-        # pybullet's IK wants lower/upper/ranges/rest for every movable joint
         self.reset_joints(np.array(robot["home_q"]))
 
     # -- state ------------------------------------------------------------------------
@@ -96,7 +95,9 @@ class PybulletArm(RobotArm):
         for j, v in zip(self.joints, q):
             p.resetJointState(self.body, j, float(v), physicsClientId=cid)
         reached = self.tool_pose_world()
-        for j, v, vel in zip(self.joints, current, self.joint_velocities() * 0):
+        # put the arm back (resetJointState also zeroes the joint velocities; the motors
+        # re-establish them within the step)
+        for j, v in zip(self.joints, current):
             p.resetJointState(self.body, j, float(v), physicsClientId=cid)
         err_p = float(np.linalg.norm(reached[:3, 3] - T_world_tool[:3, 3]))
         err_r = rotation_angle(reached[:3, :3].T @ T_world_tool[:3, :3])
