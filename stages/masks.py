@@ -2,9 +2,15 @@
 
 In each kept frame, the pixels whose flow norm exceeds the threshold (towards the next
 frame, and carried over from the previous one), minus the robot mask, closed and
-hole-filled, split into connected components. Components belong to the object being poked
+hole-filled, then completed with the above-table depth region it lies in, split into
+connected components. Components belong to the object being poked
 at that moment (the poke events name its proposal): the largest one, and any that overlap
 that object's mask in the previous frame. Label PNGs: 0 = none, k + 1 = proposal k.
+
+The robot mask (dilated by a margin, since flow bleeds past the arm's edge) is removed from
+the flow seed. The depth completion uses a depth-aware robot mask instead: near the arm, only
+pixels whose measured depth lies at the arm's rendered depth count as arm, so the strip of
+an object beside the pusher, or in front of the arm, is given back.
 """
 
 from __future__ import annotations
@@ -26,6 +32,10 @@ class MaskParams:
     # textureless parts of the object have little flow); needs this share of the region
     complete_with_depth: bool = True
     completion_overlap: float = 0.1
+    # near the arm, a pixel is arm only if its depth is within this of the arm's rendered depth
+    # around it (0 turns the depth-aware robot mask off: the dilated mask is used throughout)
+    robot_depth_tol_m: float = 0.015
+    robot_depth_window_px: int = 12  # how far from a pixel the arm's rendered depth is looked up
 
 
 def poke_windows(events: list[dict]) -> list[tuple[int, int, int]]:
@@ -83,6 +93,23 @@ def complete_with_regions(mask, regions, min_overlap: float):
     return mask | take[comp]
 
 
+def arm_like_pixels(band, arm_depth, depth, radius_px: int, tol_m: float):
+    """(H, W) bool: pixels of ``band`` (the dilated robot mask) that may show the arm: no
+    depth measurement, or a measured ``depth`` (H, W metres, NaN = none) within ``tol_m`` of
+    the arm's rendered depth (``arm_depth``, H, W metres, inf = no arm) somewhere within
+    ``radius_px``. Pixels clearly in front of or behind the arm are left out."""
+    import cv2
+    import numpy as np
+
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius_px + 1, 2 * radius_px + 1))
+    finite = np.isfinite(arm_depth)
+    nearest = cv2.erode(np.where(finite, arm_depth, 1e6).astype(np.float32), k)
+    farthest = cv2.dilate(np.where(finite, arm_depth, 0.0).astype(np.float32), k)
+    measured = np.isfinite(depth) & (depth > 0)
+    at_arm = (depth > nearest - tol_m) & (depth < farthest + tol_m)
+    return band & (~measured | at_arm)
+
+
 def run(ctx) -> None:
     import json
     from pathlib import Path
@@ -99,7 +126,8 @@ def run(ctx) -> None:
     stamps = rec.stamps_ns()
     windows = poke_windows(rec.poke_events())
     kept = json.loads(Path(ctx.inputs["frames"]).read_text())["kept"]
-    flow_dir, robot_dir = ctx.inputs["flow"], ctx.inputs["robot_masks"]
+    flow_dir, robot_dir, arm_depth_dir = ctx.inputs["flow"], ctx.inputs["robot_masks"], ctx.inputs["robot_depth"]
+    from stages.robot_masks import load_arm_depth
     n = len(stamps)
     out = ctx.outputs["masks"]
     out.mkdir()
@@ -120,14 +148,19 @@ def run(ctx) -> None:
             f_out = load_flow(flow_dir, t) if t + 1 < n else None
             f_in = load_flow(flow_dir, t - 1) if t > 0 else None
             arm = cv2.dilate((iio.imread(robot_dir / f"{t:06d}.png") > 0).astype(np.uint8), margin) > 0
-            pts, uv = world_points(rec.frame(t).depth.astype(np.float64), cam, rec.T_world_cam)
+            depth = rec.frame(t).depth.astype(np.float64)
+            pts, uv = world_points(depth, cam, rec.T_world_cam)
             h = plane.height(pts)
             above = np.zeros(arm.shape, dtype=bool)
             ok = (h > p.min_height_m) & (h < p.max_height_m)
             above[uv[ok, 1], uv[ok, 0]] = True
             m = clean_mask(moving_mask(f_out, f_in, p.flow_threshold_px) & ~arm & above, p.close_px) & ~arm & above
             if p.complete_with_depth:
-                m = complete_with_regions(m, above & ~arm, p.completion_overlap)
+                arm_like = arm
+                if p.robot_depth_tol_m > 0:
+                    arm_like = arm_like_pixels(arm, load_arm_depth(arm_depth_dir, t), depth,
+                                               p.robot_depth_window_px, p.robot_depth_tol_m)
+                m = complete_with_regions(m, above & ~arm_like, p.completion_overlap)
             count, comp, stats, _ = cv2.connectedComponentsWithStats(m.astype(np.uint8), connectivity=8)
             sizes = stats[1:, cv2.CC_STAT_AREA]
             keep = np.zeros(m.shape, dtype=bool)
@@ -152,7 +185,7 @@ STAGE = Stage(
     name="masks",
     run=run,
     inputs={"recording": "poke.recording", "flow": "flow.flow", "frames": "frames.frames",
-            "robot_masks": "robot_masks.masks"},
+            "robot_masks": "robot_masks.masks", "robot_depth": "robot_masks.depth"},
     params={"masks": MaskParams},
     outputs={"masks": "masks"},
     description="initial per-object masks: moving pixels minus the robot, split by the poke events",

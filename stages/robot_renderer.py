@@ -1,4 +1,4 @@
-"""Render an arm's silhouette from its URDF: pybullet's headless renderer, segmentation only."""
+"""Render an arm from its URDF with pybullet's headless renderer: silhouette and depth."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stages.camera import PinholeCamera, gl_view_matrix
+from stages.camera import PinholeCamera, gl_view_matrix, linearize_gl_depth
 from stages.geometry import transform_to_pose
 
 
@@ -29,24 +29,23 @@ class RobotRenderer:
         self.camera = PinholeCamera(np.asarray(K, dtype=float), width, height)
         self.view = gl_view_matrix(np.asarray(T_world_cam, dtype=float))
         self.proj = self.camera.gl_projection(near, far)
+        self.near, self.far = near, far
 
-    def mask(self, joint_positions: dict[str, float], dilation_px: int = 0) -> np.ndarray:
-        """(H, W) bool: pixels showing the arm at ``joint_positions`` (name -> radians)."""
-        import cv2
-
+    def render(self, joint_positions: dict[str, float]) -> tuple[np.ndarray, np.ndarray]:
+        """The arm at ``joint_positions`` (name -> radians): its silhouette, (H, W) bool, and
+        its z-depth in metres, (H, W) float64, inf where the arm is not."""
         pb = self.pb
         for name, q in joint_positions.items():
             if name in self.joints:
                 pb.resetJointState(self.body, self.joints[name], float(q), physicsClientId=self.cid)
         w, h = self.camera.width, self.camera.height
-        _, _, _, _, seg = pb.getCameraImage(w, h, viewMatrix=self.view, projectionMatrix=self.proj,
-                                            renderer=pb.ER_TINY_RENDERER, physicsClientId=self.cid)
-        mask = (np.asarray(seg).reshape(h, w) & ((1 << 24) - 1)) == self.body
-        mask &= np.asarray(seg).reshape(h, w) >= 0
-        if dilation_px > 0:
-            k = 2 * dilation_px + 1
-            mask = cv2.dilate(mask.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))).astype(bool)
-        return mask
+        _, _, _, zbuf, seg = pb.getCameraImage(w, h, viewMatrix=self.view, projectionMatrix=self.proj,
+                                               renderer=pb.ER_TINY_RENDERER, physicsClientId=self.cid)
+        seg = np.asarray(seg).reshape(h, w)
+        mask = ((seg & ((1 << 24) - 1)) == self.body) & (seg >= 0)
+        depth = linearize_gl_depth(np.asarray(zbuf).reshape(h, w), self.near, self.far)
+        depth[~mask] = np.inf
+        return mask, depth
 
     def close(self) -> None:
         if self.cid is not None:
