@@ -78,6 +78,11 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         return _dispatch(args, " ".join(["poke", *(sys.argv[1:] if argv is None else argv)]))
+    except BrokenPipeError:  # `poke versions | head`: the reader left; not an error
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
     except PipelineError as exc:
         print(f"poke: error: {exc}", file=sys.stderr)
         return 1
