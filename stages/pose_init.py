@@ -35,7 +35,7 @@ def run(ctx) -> None:
 
     from stages.camera import PinholeCamera
     from stages.flow import load_flow
-    from stages.geometry import make_transform, rotation_angle, transform_points, transform_to_pose
+    from stages.geometry import make_transform, rotation_angle, transform_points
     from stages.recording import Recording
     from stages.registration import icp, ransac_rigid, scene_flow_correspondences
 
@@ -101,21 +101,12 @@ def run(ctx) -> None:
             steps += 1
             if target_mask is not None and (target_mask == obj + 1).sum() > 50:
                 model = _voxel_merge(model, transform_points(np.linalg.inv(T), tgt_w), p.model_voxel_m)
-        tracks[obj] = poses
+        tracks[obj] = [poses[t] for t in range(n)]
         stats[str(obj)] = {"first_frame": first, "steps": steps, "rejected_steps": rejected}
-    out = ctx.outputs["poses"]
-    out.mkdir()
-    stamps = rec.stamps_ns()
-    data = {"frame": "T_world_object, metres; the object frame: first mask's centroid, world axes", "objects": {}}
-    for obj, poses in tracks.items():
-        data["objects"][str(obj)] = [{"index": t, "stamp_ns": int(stamps[t]), "T_world_object": poses[t].tolist()}
-                                     for t in range(n)]
-        lines = []
-        for t in range(n):
-            pos, q = transform_to_pose(poses[t])
-            lines.append(f"{stamps[t] / 1e9:.9f} {pos[0]:.6f} {pos[1]:.6f} {pos[2]:.6f} {q[0]:.7f} {q[1]:.7f} {q[2]:.7f} {q[3]:.7f}")
-        (out / f"object_{obj}.tum").write_text("\n".join(lines) + "\n")
-    (out / "poses.json").write_text(json.dumps(data))
+    from stages.pose_tracks import write_pose_tracks
+
+    write_pose_tracks(ctx.outputs["poses"], tracks, rec.stamps_ns(),
+                      "T_world_object, metres; the object frame: first mask's centroid, world axes")
     ctx.metrics["objects"] = stats
 
 
