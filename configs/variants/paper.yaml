@@ -1,0 +1,31 @@
+# The paper's model and config (DESIGN.md): MLPs with positional encoding (VolSDF's 8 x 256
+# SDF network, an 8 x 256 background NeRF), 192 uniform samples per ray shared by all fields
+# (no per-object or depth-guided samples), Adam 5e-4 (fields) / 1e-3 (poses), 10k + 10k + 50k
+# iterations. Slow on a CPU: bench/recon_speed.py runs it under wall-clock budgets.
+# Layer it on the default: poke run evaluate -c configs/variants/paper.yaml
+reconstruct:
+  rays_per_batch: 1024
+  samples:
+    background: 192
+    near_depth: 0
+    object: 0
+  object_field:
+    encoding: frequency
+    frequencies: 6
+    hidden: 256
+    layers: 8
+    colour_layers: 4
+    activation: softplus
+    beta_init_m: 0.04  # VolSDF's 0.1 in its unit sphere, for a scene of about 0.4 m
+  background_field:
+    encoding: frequency
+    frequencies: 10
+    hidden: 256
+    layers: 8
+    activation: softplus
+  schedule:
+    background_iterations: 10000
+    object_iterations: 10000
+    joint_iterations: 50000
+    lr_network: 0.0005
+    lr_poses: 0.001

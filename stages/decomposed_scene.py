@@ -1,0 +1,148 @@
+"""The scene of the reconstruction: background field, object VolSDFs and per-frame object poses.
+
+Object k's pose in frame f is T_world_object = T_init(f) exp(xi_f) with the twist xi_f (the
+correction, in the object frame) a parameter; frame 0's twist is held at zero, so the first
+frame defines the object frame. A world point x is seen by object k at
+x_o = T_world_object^-1 x (the paper's x_o = (xi_t^k)^-1 x).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from stages.neural_fields import BackgroundField, ObjectSDF
+from stages.se3 import se3_exp
+from stages.volume_rendering import composite, ray_box_intersection, stratified_samples
+
+
+class DecomposedScene(nn.Module):
+    def __init__(self, background: BackgroundField, objects: list[ObjectSDF], T_init: torch.Tensor):
+        """``T_init``: (K, F, 4, 4) initial T_world_object of K objects in F frames."""
+        super().__init__()
+        self.background = background
+        self.objects = nn.ModuleList(objects)
+        self.register_buffer("T_init", T_init.float())
+        self.pose_twists = nn.Parameter(torch.zeros(T_init.shape[0], T_init.shape[1], 6))
+        self.register_buffer("pose_free", torch.ones(T_init.shape[1], 1))
+        self.pose_free[0] = 0.0
+
+    def field_parameters(self):
+        return [p for n, p in self.named_parameters() if n != "pose_twists"]
+
+    def object_poses(self, frames: torch.Tensor | None = None) -> torch.Tensor:
+        """(K, R, 4, 4) T_world_object at ``frames`` (R,) (all frames when None)."""
+        xi = self.pose_twists * self.pose_free
+        T = self.T_init @ se3_exp(xi)
+        return T if frames is None else T[:, frames]
+
+    @torch.no_grad()
+    def update_occupancy(self, resolution: int = 48, band_m: float | None = None) -> None:
+        """Cache, per object, a (resolution^3) grid over its box of where its SDF is within the
+        surface band (1), inside beyond it (2) or outside beyond it (0). ``render`` then
+        evaluates the network only at band samples: outside ones get no density, inside ones
+        the interior density 1/beta (space skipping for rendering)."""
+        self.occupancy = []
+        for obj in self.objects:
+            lo, hi = obj.lo, obj.hi
+            axes = [torch.linspace(float(lo[i]), float(hi[i]), resolution, device=lo.device) for i in range(3)]
+            pts = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+            d = torch.cat([obj.sdf(c) for c in pts.split(65536)]).reshape(resolution, resolution, resolution)
+            cell = float(((hi - lo) / (resolution - 1)).max())
+            band = band_m if band_m is not None else 2 * cell + 4 * float(obj.beta())
+            occ = torch.zeros_like(d, dtype=torch.uint8)
+            occ[d.abs() <= band] = 1
+            occ[d < -band] = 2
+            self.occupancy.append(occ)
+
+    def clear_occupancy(self) -> None:
+        self.occupancy = None
+
+    def _occupancy_at(self, k: int, xo: torch.Tensor) -> torch.Tensor:
+        occ = self.occupancy[k]
+        obj = self.objects[k]
+        r = occ.shape[0]
+        idx = ((xo - obj.lo) / (obj.hi - obj.lo) * (r - 1)).round().long().clamp(0, r - 1)
+        return occ[idx[:, 0], idx[:, 1], idx[:, 2]]
+
+    def render(self, origins: torch.Tensor, dirs: torch.Tensor, frames: torch.Tensor, counts,
+               depth_hint: torch.Tensor | None = None, generator: torch.Generator | None = None,
+               jitter: bool = True, with_background: bool = True, with_objects: bool = True,
+               object_colour_one: bool = False) -> dict:
+        """Render rays (origins, dirs: (R, 3) world, dirs with camera-z component 1) of frames (R,).
+        ``counts`` (a ``reconstruct.SampleCounts``) sets the samples per ray.
+
+        Returns composite()'s dict plus, per object, the samples inside its box (for the
+        sparsity and Eikonal losses): ``object_samples`` = [(ray index (M,), t (M,),
+        density (M,), object-frame points (M, 3))]."""
+        R = origins.shape[0]
+        norms = dirs.norm(dim=-1)
+        bg = self.background
+        tn_b, tf_b, hit_b = ray_box_intersection(origins, dirs, bg.lo, bg.hi)
+        tf_b = torch.where(hit_b, tf_b, tn_b + 1e-3)
+        sets = [stratified_samples(tn_b, tf_b, counts.background, generator, jitter)]
+        if depth_hint is not None and counts.near_depth > 0:
+            valid = torch.isfinite(depth_hint) & (depth_hint > 0)
+            centre = torch.where(valid, depth_hint, tf_b)
+            near = stratified_samples(centre - counts.near_depth_m, centre + counts.near_depth_m,
+                                      counts.near_depth, generator, jitter)
+            sets.append(torch.where(valid[:, None], near, tf_b[:, None]).clamp(tn_b[:, None], tf_b[:, None]))
+        active = list(self.objects) if with_objects else []
+        T = self.object_poses(frames)  # (K, R, 4, 4)
+        R_wo, p_wo = T[..., :3, :3], T[..., :3, 3]
+        o_obj = torch.einsum("krji,krj->kri", R_wo, origins[None] - p_wo)  # R^T (o - p)
+        d_obj = torch.einsum("krji,krj->kri", R_wo, dirs[None].expand_as(o_obj))
+        spans = []
+        for k, obj in enumerate(active):
+            tn, tf, hit = ray_box_intersection(o_obj[k], d_obj[k], obj.lo, obj.hi)
+            if not bool(hit.any()):  # no ray of this batch meets the object: no samples for it
+                spans.append(None)
+                continue
+            spans.append((tn, tf, hit))
+            tk = stratified_samples(tn, torch.where(hit, tf, tn + 1e-3), counts.object, generator, jitter)
+            sets.append(torch.where(hit[:, None], tk, tf_b[:, None]))
+        t, _ = torch.sort(torch.cat(sets, -1), -1)
+        S = t.shape[1]
+        n_fields = 1 + len(self.objects)
+        sigmas = torch.zeros(n_fields, R, S, device=t.device)
+        colours = torch.zeros(n_fields, R, S, 3, device=t.device)
+        if with_background:
+            x = (origins[:, None] + t[..., None] * dirs[:, None]).reshape(-1, 3)
+            inside = bg.inside(x)
+            idx = inside.nonzero()[:, 0]
+            if len(idx):
+                s_b, c_b = bg(x[idx])
+                sigmas[0].view(-1)[idx] = s_b
+                colours[0].view(-1, 3)[idx] = c_b
+        object_samples = []
+        for k, obj in enumerate(active):
+            if spans[k] is None:
+                object_samples.append(None)
+                continue
+            tn, tf, hit = spans[k]
+            inside = hit[:, None] & (t >= tn[:, None]) & (t <= tf[:, None])
+            ray_i, samp_i = inside.nonzero(as_tuple=True)
+            if len(ray_i) == 0:
+                object_samples.append(None)
+                continue
+            xo = o_obj[k][ray_i] + t[ray_i, samp_i, None] * d_obj[k][ray_i]
+            if getattr(self, "occupancy", None) is not None:
+                state = self._occupancy_at(k, xo)
+                interior = state == 2
+                sigmas[k + 1][ray_i[interior], samp_i[interior]] = 1.0 / obj.beta()
+                if object_colour_one:
+                    colours[k + 1][ray_i[interior], samp_i[interior]] = 1.0
+                band = state == 1
+                ray_i, samp_i, xo = ray_i[band], samp_i[band], xo[band]
+                if len(ray_i) == 0:
+                    object_samples.append(None)
+                    continue
+            vd = d_obj[k][ray_i] / d_obj[k][ray_i].norm(dim=-1, keepdim=True)
+            _, s_k, c_k = obj(xo, vd)
+            sigmas[k + 1][ray_i, samp_i] = s_k
+            colours[k + 1][ray_i, samp_i] = torch.ones_like(c_k) if object_colour_one else c_k
+            object_samples.append((ray_i, t[ray_i, samp_i], s_k, xo))
+        out = composite(t, norms, sigmas, colours)
+        out["object_samples"] = object_samples
+        out["t"] = t
+        return out

@@ -1,0 +1,175 @@
+"""The decomposed scene: a background radiance field and one VolSDF per object (paper Sec. III-B).
+
+Two encodings of a point, selectable per field:
+- ``grid``: multi-resolution dense feature grids over the field's box, trilinearly
+  interpolated (DVGO / instant-NGP style, without hashing: the boxes are small), with a tiny
+  MLP head. Fast on a CPU.
+- ``frequency``: the positional encoding of NeRF / VolSDF with a deep MLP, the paper's model.
+
+Every field lives in an axis-aligned box (metres): the background in the world frame, each
+object in its own frame. Outside its box an object has no density.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+
+def laplace_cdf(s: torch.Tensor, beta: torch.Tensor) -> torch.Tensor:
+    """Psi_beta(s): CDF of the zero-mean Laplace distribution with scale ``beta``."""
+    e = 0.5 * torch.exp(-s.abs() / beta)
+    return torch.where(s <= 0, e, 1 - e)
+
+
+def volsdf_density(sdf: torch.Tensor, beta: torch.Tensor) -> torch.Tensor:
+    """VolSDF density sigma = (1 / beta) Psi_beta(-d), in 1/metre for ``sdf`` d in metres."""
+    return laplace_cdf(-sdf, beta) / beta
+
+
+class GridEncoding(nn.Module):
+    """Multi-resolution dense grids over a box: (N, 3) points -> (N, levels * features)."""
+
+    def __init__(self, lo, hi, levels: int, base_resolution: int, finest_voxel_m: float,
+                 max_resolution: int, features: int):
+        super().__init__()
+        lo, hi = torch.as_tensor(lo, dtype=torch.float32), torch.as_tensor(hi, dtype=torch.float32)
+        self.register_buffer("lo", lo)
+        self.register_buffer("hi", hi)
+        extent = hi - lo
+        finest = min(max_resolution, max(base_resolution, int(math.ceil(float(extent.max()) / finest_voxel_m))))
+        growth = (finest / base_resolution) ** (1.0 / max(levels - 1, 1))
+        self.grids = nn.ParameterList()
+        self.resolutions = []
+        for level in range(levels):
+            r = base_resolution * growth ** level
+            res = [max(2, int(round(r * float(e) / float(extent.max())))) + 1 for e in extent]  # x, y, z
+            self.resolutions.append(res)
+            g = torch.empty(1, features, res[2], res[1], res[0]).uniform_(-1e-4, 1e-4)
+            self.grids.append(nn.Parameter(g))
+        self.out_dim = levels * features
+
+    @property
+    def finest_voxel_m(self) -> float:
+        res = self.resolutions[-1]
+        return float(((self.hi - self.lo) / torch.tensor([r - 1 for r in res])).min())
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        u = (2 * (x - self.lo) / (self.hi - self.lo) - 1).view(1, -1, 1, 1, 3)
+        feats = [F.grid_sample(g, u, mode="bilinear", padding_mode="border", align_corners=True) for g in self.grids]
+        return torch.cat(feats, dim=1).view(self.out_dim, -1).t()
+
+
+class FrequencyEncoding(nn.Module):
+    """NeRF's positional encoding of points normalised to the box: (N, 3) -> (N, 3 + 6 L)."""
+
+    def __init__(self, lo, hi, frequencies: int):
+        super().__init__()
+        self.register_buffer("lo", torch.as_tensor(lo, dtype=torch.float32))
+        self.register_buffer("hi", torch.as_tensor(hi, dtype=torch.float32))
+        self.register_buffer("bands", (2.0 ** torch.arange(frequencies)) * math.pi)
+        self.out_dim = 3 + 6 * frequencies
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        u = 2 * (x - self.lo) / (self.hi - self.lo) - 1
+        s = (u[..., None] * self.bands).flatten(-2)
+        return torch.cat([u, torch.sin(s), torch.cos(s)], dim=-1)
+
+
+def make_encoding(kind: str, lo, hi, p) -> nn.Module:
+    if kind == "grid":
+        return GridEncoding(lo, hi, p.grid_levels, p.grid_base_resolution, p.grid_finest_voxel_m,
+                            p.grid_max_resolution, p.grid_features)
+    if kind == "frequency":
+        return FrequencyEncoding(lo, hi, p.frequencies)
+    raise ValueError(f"unknown field encoding {kind!r} (expected 'grid' or 'frequency')")
+
+
+def mlp(inp: int, hidden: int, layers: int, out: int, activation: str = "softplus") -> nn.Sequential:
+    """``layers`` hidden layers of ``hidden`` units; "softplus" (beta 100, VolSDF's) or "relu"."""
+    if activation not in ("softplus", "relu"):
+        raise ValueError(f"unknown activation {activation!r} (expected 'softplus' or 'relu')")
+    mods, d = [], inp
+    for _ in range(layers):
+        mods += [nn.Linear(d, hidden), nn.Softplus(beta=100) if activation == "softplus" else nn.ReLU()]
+        d = hidden
+    mods.append(nn.Linear(d, out))
+    return nn.Sequential(*mods)
+
+
+class ObjectSDF(nn.Module):
+    """One object's VolSDF in its own frame: signed distance (metres), radiance, learnable beta.
+
+    The SDF is a sphere prior (the geometric initialisation of VolSDF) plus the network's
+    output, whose last layer starts at zero."""
+
+    GEO_FEATURES = 15
+
+    def __init__(self, lo, hi, p):
+        super().__init__()
+        self.encoding = make_encoding(p.encoding, lo, hi, p)
+        self.sdf_net = mlp(self.encoding.out_dim + 3, p.hidden, p.layers, 1 + self.GEO_FEATURES, p.activation)
+        nn.init.zeros_(self.sdf_net[-1].weight)
+        nn.init.zeros_(self.sdf_net[-1].bias)
+        self.colour_net = mlp(self.GEO_FEATURES + self.encoding.out_dim + 3, p.hidden, max(1, p.colour_layers), 3, p.activation)
+        lo_t, hi_t = torch.as_tensor(lo, dtype=torch.float32), torch.as_tensor(hi, dtype=torch.float32)
+        self.register_buffer("lo", lo_t)
+        self.register_buffer("hi", hi_t)
+        self.register_buffer("centre", torch.as_tensor(p.sphere_centre, dtype=torch.float32)
+                             if p.sphere_centre is not None else (lo_t + hi_t) / 2)
+        self.register_buffer("radius", torch.tensor(float(p.sphere_radius_fraction) * float((hi_t - lo_t).min()) / 2))
+        self.log_beta = nn.Parameter(torch.tensor(math.log(p.beta_init_m)))
+        self.beta_min = p.beta_min_m
+
+    def beta(self) -> torch.Tensor:
+        return self.log_beta.exp().clamp_min(self.beta_min)
+
+    def inside(self, x: torch.Tensor) -> torch.Tensor:
+        return ((x >= self.lo) & (x <= self.hi)).all(-1)
+
+    def _features(self, x):
+        enc = self.encoding(x)
+        out = self.sdf_net(torch.cat([enc, (x - self.centre) / (self.hi - self.lo).max()], -1))
+        prior = (x - self.centre).norm(dim=-1) - self.radius
+        return out[:, 0] + prior, out[:, 1:], enc
+
+    def sdf(self, x: torch.Tensor) -> torch.Tensor:
+        """(N,) signed distances (metres) at object-frame points (N, 3)."""
+        return self._features(x)[0]
+
+    def forward(self, x: torch.Tensor, view_dirs: torch.Tensor):
+        """Object-frame points (N, 3) and unit viewing directions (N, 3) in the object frame ->
+        (sdf (N,), density (N,) 1/m, rgb (N, 3) in [0, 1])."""
+        d, geo, enc = self._features(x)
+        rgb = torch.sigmoid(self.colour_net(torch.cat([geo, enc, view_dirs], -1)))
+        return d, volsdf_density(d, self.beta()), rgb
+
+    def sdf_gradient(self, x: torch.Tensor, h: float) -> torch.Tensor:
+        """(N, 3) central-difference gradient of the SDF (the Eikonal term's numerical gradient)."""
+        offsets = torch.eye(3, dtype=x.dtype, device=x.device) * h
+        pts = torch.cat([x + o for o in offsets] + [x - o for o in offsets], 0)
+        d = self.sdf(pts).view(6, -1)
+        return ((d[:3] - d[3:]) / (2 * h)).t()
+
+
+class BackgroundField(nn.Module):
+    """The background NeRF in the world frame: density (1/m) and radiance at points (N, 3)."""
+
+    def __init__(self, lo, hi, p):
+        super().__init__()
+        self.encoding = make_encoding(p.encoding, lo, hi, p)
+        self.net = mlp(self.encoding.out_dim, p.hidden, p.layers, 4, p.activation)
+        self.register_buffer("lo", torch.as_tensor(lo, dtype=torch.float32))
+        self.register_buffer("hi", torch.as_tensor(hi, dtype=torch.float32))
+        self.density_shift = p.density_shift
+
+    def inside(self, x: torch.Tensor) -> torch.Tensor:
+        return ((x >= self.lo) & (x <= self.hi)).all(-1)
+
+    def forward(self, x: torch.Tensor):
+        out = self.net(self.encoding(x))
+        sigma = F.softplus(out[:, 0] + self.density_shift) * 100.0
+        return sigma, torch.sigmoid(out[:, 1:])

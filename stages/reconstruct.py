@@ -1,0 +1,172 @@
+"""Stage ``reconstruct``: decomposed neural fields with per-frame object poses (paper Sec. III-B).
+
+A background field plus one VolSDF per discovered object, composed by summing densities,
+trained on the kept frames with the paper's losses (L1 colour, L1 depth, Eikonal, the
+depth-weighted sparsity loss) and its stage-wise schedule:
+1. the background alone, on rays outside every object mask and every robot mask;
+2. the objects alone, on rays inside the object masks, poses fixed;
+3. everything jointly, poses included (half the rays inside the object masks, half over the
+   image, none inside the robot masks); the poses are frozen for a short last phase.
+
+Default model: multi-resolution dense grids with tiny MLP heads, samples only inside each
+object's box in its own frame plus a few around the measured depth; `configs/variants/
+paper.yaml` selects the paper's MLPs with positional encoding and 192 uniform samples.
+
+Loss weights are given in the paper's units (its code scales metres by 2.5) and converted:
+the depth term is multiplied by ``paper_units_per_metre`` and the sparsity decay w becomes
+w * paper_units_per_metre per metre.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from pipeline import Stage
+
+
+@dataclass
+class SampleCounts:
+    background: int = 32  # stratified over the ray's span through the background box
+    near_depth: int = 16  # within +-near_depth_m of the measured depth (RGB-D guided; 0 = off)
+    near_depth_m: float = 0.03
+    object: int = 32  # stratified over the ray's span through each object's box
+
+
+@dataclass
+class FieldParams:
+    encoding: str = "grid"  # "grid" (dense multi-resolution grids + tiny MLP) or "frequency" (the paper's)
+    grid_levels: int = 4
+    grid_base_resolution: int = 12
+    grid_finest_voxel_m: float = 0.002
+    grid_max_resolution: int = 128
+    grid_features: int = 2
+    frequencies: int = 6  # positional-encoding octaves ("frequency")
+    hidden: int = 32
+    layers: int = 1
+    activation: str = "relu"  # "relu" or "softplus" (VolSDF's, beta 100)
+
+
+@dataclass
+class ObjectFieldParams(FieldParams):
+    colour_layers: int = 1
+    beta_init_m: float = 0.004
+    beta_min_m: float = 0.0005
+    sphere_radius_fraction: float = 0.5  # initial sphere: this share of the box's smallest half-side
+    sphere_centre: list[float] | None = None  # object frame; None = the box centre
+
+
+@dataclass
+class BackgroundFieldParams(FieldParams):
+    grid_base_resolution: int = 16
+    grid_finest_voxel_m: float = 0.006
+    grid_max_resolution: int = 192
+    frequencies: int = 10
+    density_shift: float = -4.0
+
+
+@dataclass
+class LossWeights:
+    colour: float = 1.0
+    depth: float = 1.0  # w2, paper units
+    eikonal: float = 0.1  # w3
+    sparsity: float = 2e-5  # w4, for a batch of 1024 rays (scaled to the batch size)
+    sparsity_decay: float = 200.0  # w in w_sp = exp(-w max(z_m - z_i, 0)), paper units
+    pose_smoothness: float = 0.005  # L1 between consecutive frames' pose corrections
+    paper_units_per_metre: float = 2.5
+
+
+@dataclass
+class Schedule:
+    background_iterations: int = 300
+    object_iterations: int = 300
+    joint_iterations: int = 1200
+    freeze_poses_last: float = 0.1  # share of the joint iterations at the end with poses fixed
+    lr_grid: float = 0.02  # grid features
+    lr_network: float = 0.002  # MLP weights and beta
+    lr_poses: float = 0.005  # each frame's twist sees few steps on a CPU budget: higher than the paper's 1e-3
+    lr_decay: float = 0.1  # each phase's learning rates decay exponentially to this share
+    # > 0: a wall-clock budget for the whole training, shared among the phases in proportion
+    # to their iterations (bench/recon_speed.py); the result then depends on the machine
+    max_train_s: float = 0.0
+
+
+@dataclass
+class ReconstructParams:
+    seed: int = 0
+    device: str = "auto"  # "auto" (CUDA when there is one), "cpu" or "cuda"
+    threads: int = 0  # torch CPU threads, 0 = torch's default
+    rays_per_batch: int = 1024
+    frames_per_batch: int = 32  # a batch's rays come from this many frames (0 = any frame)
+    sampling: str = "foreground"  # joint phase: "foreground" (the paper's) or "uniform"
+    object_fraction: float = 0.5
+    eikonal_points: int = 1024  # per object per iteration, half at ray samples, half uniform in the box
+    samples: SampleCounts = field(default_factory=SampleCounts)
+    object_field: ObjectFieldParams = field(default_factory=ObjectFieldParams)
+    background_field: BackgroundFieldParams = field(default_factory=BackgroundFieldParams)
+    losses: LossWeights = field(default_factory=LossWeights)
+    schedule: Schedule = field(default_factory=Schedule)
+    box_margin_m: float = 0.02  # around the object's points, in its frame
+    mask_frame_stride: int = 3  # render masks for every n-th kept frame (the IoU is over those)
+    mask_samples: int = 48
+    preview_frames: int = 3
+
+
+def run(ctx) -> None:
+    import json
+    import resource
+    import time
+
+    import numpy as np
+    import torch
+
+    from stages import reconstruction as R
+    from stages.recording import Recording
+
+    p: ReconstructParams = ctx.params.reconstruct
+    torch.manual_seed(p.seed)
+    if p.threads > 0:
+        torch.set_num_threads(p.threads)
+    device = R.pick_device(p.device)
+    rec = Recording(ctx.inputs["recording"])
+    kept = json.loads(ctx.inputs["frames"].read_text())["kept"]
+    init = json.loads((ctx.inputs["poses"] / "poses.json").read_text())["objects"]
+    if not init:
+        raise ValueError(f"{ctx.inputs['poses']}: no object pose tracks: nothing to reconstruct")
+    data = R.load_training_data(rec, kept, ctx.inputs["masks"], ctx.inputs["robot_masks"], ctx.progress)
+    object_ids = sorted(int(k) for k in init)
+    T_init = np.stack([[np.array(init[str(k)][t]["T_world_object"]) for t in kept] for k in object_ids])
+    boxes = {k: R.object_box(data, k, T_init[i], p.box_margin_m) for i, k in enumerate(object_ids)}
+    bg_box = R.background_box(data)
+    ctx.log.info("background box %s; object boxes %s", bg_box, boxes)
+    scene = R.build_scene(p, bg_box, [boxes[k] for k in object_ids], torch.as_tensor(T_init)).to(device)
+    t0 = time.monotonic()
+    history = R.train(scene, data, p, device, ctx.progress, ctx.log)
+    train_s = time.monotonic() - t0
+    ckpt = ctx.outputs["checkpoints"]
+    R.save_scene(scene, ckpt, p, bg_box, {k: boxes[k] for k in object_ids}, object_ids, kept, data.T_world_cam)
+    poses = R.refined_poses(scene, kept, len(rec.stamps_ns()))
+    R.write_pose_tracks(ctx.outputs["poses"], object_ids, poses, rec.stamps_ns())
+    t1 = time.monotonic()
+    R.render_masks(scene, data, object_ids, p, device, ctx.outputs["masks"], ctx.inputs["robot_depth"], ctx.progress)
+    R.write_previews(scene, data, p, device, ctx.outputs["previews"])
+    R.plot_losses(history, ctx.outputs["previews"] / "losses.png")
+    (ctx.outputs["previews"] / "losses.json").write_text(json.dumps(history))
+    last = {k: float(np.mean(v[-50:])) for k, v in history.items() if k != "phase"}
+    ctx.metrics.update({
+        "objects": [str(k) for k in object_ids], "frames": len(kept), "device": str(device),
+        "iterations": len(history["total"]), "train_s": round(train_s, 1),
+        "render_s": round(time.monotonic() - t1, 1), "final_losses": last,
+        "beta_m": {str(k): float(o.beta()) for k, o in zip(object_ids, scene.objects)},
+        "peak_rss_gb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20, 2),  # this process
+    })
+
+
+STAGE = Stage(
+    name="reconstruct",
+    run=run,
+    inputs={"recording": "poke.recording", "frames": "frames.frames", "masks": "masks.masks",
+            "robot_masks": "robot_masks.masks", "robot_depth": "robot_masks.depth", "poses": "pose_init.poses"},
+    params={"reconstruct": ReconstructParams},
+    outputs={"checkpoints": "checkpoints", "poses": "poses", "masks": "masks", "previews": "previews"},
+    description="background NeRF + one VolSDF per object with per-frame poses, trained stage-wise",
+)

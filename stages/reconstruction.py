@@ -1,0 +1,491 @@
+"""The decomposed reconstruction's data, training loop, checkpoints and renderings.
+
+Used by the ``reconstruct`` stage (training) and by ``mesh`` and ``evaluate`` (loading the
+trained scene). Shapes: F kept frames of H x W pixels; K objects; R rays in a batch.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from stages.decomposed_scene import DecomposedScene
+from stages.neural_fields import BackgroundField, GridEncoding, ObjectSDF
+from stages.ray_sampling import RaySampler
+
+
+def pick_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise RuntimeError("reconstruct.device is 'cuda' but torch sees no CUDA device")
+    return torch.device(name)
+
+
+@dataclass
+class TrainingData:
+    """The kept frames, on the CPU: rgb (F, H, W, 3) uint8, depth (F, H, W) float32 metres
+    (0 = none), labels (F, H, W) uint8 (object k has label k + 1), robot (F, H, W) bool,
+    z_max (H, W) float32 (each pixel's largest depth over the frames, 0 = never measured),
+    dirs (H, W, 3) world ray directions with camera-z component 1, origin (3,) metres."""
+
+    kept: list[int]
+    rgb: torch.Tensor
+    depth: torch.Tensor
+    labels: torch.Tensor
+    robot: torch.Tensor
+    z_max: torch.Tensor
+    dirs: torch.Tensor
+    origin: torch.Tensor
+    K: np.ndarray
+    T_world_cam: np.ndarray
+
+    @property
+    def size(self) -> tuple[int, int]:
+        return self.rgb.shape[2], self.rgb.shape[1]
+
+    def batch(self, f, v, u, device):
+        """Rays of pixels (frame index f, row v, column u) (R,) each."""
+        f, v, u = (torch.as_tensor(np.asarray(a), dtype=torch.long) for a in (f, v, u))
+        return {"frames": f.to(device), "origins": self.origin.expand(len(f), 3).to(device),
+                "dirs": self.dirs[v, u].to(device), "rgb": (self.rgb[f, v, u].float() / 255).to(device),
+                "depth": self.depth[f, v, u].to(device), "z_max": self.z_max[v, u].to(device)}
+
+
+def load_training_data(rec, kept: list[int], masks_dir: Path, robot_dir: Path, progress) -> TrainingData:
+    import imageio.v3 as iio
+
+    w, h = rec.image_size
+    F_ = len(kept)
+    rgb = np.empty((F_, h, w, 3), np.uint8)
+    depth = np.empty((F_, h, w), np.float32)
+    labels = np.empty((F_, h, w), np.uint8)
+    robot = np.empty((F_, h, w), bool)
+    index = {t: i for i, t in enumerate(kept)}
+    for frame in progress(rec.frames(kept), total=F_, desc="reconstruct: load frames", unit="frame"):
+        i = index[frame.index]
+        rgb[i] = frame.rgb
+        d = np.nan_to_num(frame.depth, nan=0.0)
+        depth[i] = np.where(np.isfinite(d) & (d > 0), d, 0.0)
+        labels[i] = iio.imread(masks_dir / f"{frame.index:06d}.png")
+        robot[i] = iio.imread(robot_dir / f"{frame.index:06d}.png") > 0
+    K = np.asarray(rec.K, dtype=np.float64)
+    T = np.asarray(rec.T_world_cam, dtype=np.float64)
+    u, v = np.meshgrid(np.arange(w), np.arange(h))
+    d_cam = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u, dtype=float)], -1)
+    dirs = d_cam @ T[:3, :3].T
+    return TrainingData(kept, torch.from_numpy(rgb), torch.from_numpy(depth), torch.from_numpy(labels),
+                        torch.from_numpy(robot), torch.from_numpy(depth.max(0)), torch.from_numpy(dirs.astype(np.float32)),
+                        torch.as_tensor(T[:3, 3], dtype=torch.float32), K, T)
+
+
+def _world_points(data: TrainingData, i: int, mask: np.ndarray) -> np.ndarray:
+    z = data.depth[i].numpy()
+    ok = mask & (z > 0)
+    v, u = np.nonzero(ok)
+    return data.origin.numpy()[None] + data.dirs.numpy()[v, u] * z[v, u, None]
+
+
+def object_box(data: TrainingData, obj: int, T_world_object: np.ndarray, margin_m: float,
+               per_frame: int = 2000, seed: int = 0, voxel_m: float = 0.01) -> tuple[list[float], list[float]]:
+    """The object's box in its own frame (lo, hi metres): its mask points over the kept frames,
+    mapped through its initial poses (F, 4, 4) into the object frame, voxelised; the densest
+    connected blob of voxels (a mask's stray pixels and a bad initial pose scatter a few
+    points far away), plus a margin."""
+    from scipy import ndimage
+
+    rng = np.random.default_rng(seed)
+    pts = []
+    for i in range(len(data.kept)):
+        mask = data.labels[i].numpy() == obj + 1
+        if not mask.any():
+            continue
+        p = _world_points(data, i, mask)
+        if len(p) > per_frame:
+            p = p[rng.choice(len(p), per_frame, replace=False)]
+        T = T_world_object[i]
+        pts.append((p - T[:3, 3]) @ T[:3, :3])
+    if not pts:
+        raise ValueError(f"object {obj} has no mask pixel with depth in any kept frame: cannot bound it")
+    pts = np.concatenate(pts)
+    cells = np.floor(pts / voxel_m).astype(np.int64)
+    base = cells.min(0)
+    cells -= base
+    grid = np.zeros(cells.max(0) + 1, np.int64)
+    np.add.at(grid, tuple(cells.T), 1)
+    dense = grid >= max(2, 0.1 * np.median(grid[grid > 0]))
+    comp, n = ndimage.label(dense, structure=np.ones((3, 3, 3)))
+    if n == 0:
+        raise ValueError(f"object {obj}: its mask points form no dense blob: cannot bound it")
+    weight = ndimage.sum(grid, comp, index=np.arange(1, n + 1))
+    keep = np.argwhere(comp == 1 + int(np.argmax(weight)))
+    lo = (keep.min(0) + base) * voxel_m - margin_m
+    hi = (keep.max(0) + 1 + base) * voxel_m + margin_m
+    return lo.round(4).tolist(), hi.round(4).tolist()
+
+
+def background_box(data: TrainingData, margin_m: float = 0.03, max_extent_m: float = 4.0):
+    """The world box (lo, hi metres) holding every pixel's farthest measured point, plus a margin."""
+    ok = data.z_max.numpy() > 0
+    if not ok.any():
+        raise ValueError("no valid depth in any kept frame: cannot bound the background")
+    pts = _world_points_zmax(data)
+    lo, hi = pts.min(0) - margin_m, pts.max(0) + margin_m
+    hi = np.minimum(hi, lo + max_extent_m)
+    return lo.round(4).tolist(), hi.round(4).tolist()
+
+
+def _world_points_zmax(data: TrainingData) -> np.ndarray:
+    z = data.z_max.numpy()
+    v, u = np.nonzero(z > 0)
+    return data.origin.numpy()[None] + data.dirs.numpy()[v, u] * z[v, u, None]
+
+
+def build_scene(p, bg_box, object_boxes, T_init: torch.Tensor) -> DecomposedScene:
+    background = BackgroundField(bg_box[0], bg_box[1], p.background_field)
+    objects = [ObjectSDF(lo, hi, p.object_field) for lo, hi in object_boxes]
+    return DecomposedScene(background, objects, T_init)
+
+
+def _param_groups(modules, sched):
+    grid, net = [], []
+    for m in modules:
+        for mod in m.modules():
+            if isinstance(mod, GridEncoding):
+                grid += list(mod.parameters())
+        ids = {id(x) for x in grid}
+        net += [x for x in m.parameters() if id(x) not in ids]
+    groups = []
+    if grid:
+        groups.append({"params": grid, "lr": sched.lr_grid, "base_lr": sched.lr_grid})
+    if net:
+        groups.append({"params": net, "lr": sched.lr_network, "base_lr": sched.lr_network})
+    return groups
+
+
+def sparsity_weight(z_max: torch.Tensor, z: torch.Tensor, decay_per_m: float) -> torch.Tensor:
+    """The paper's w_sp = exp(-w max(z_m - z_i, 0)): 1 on and behind the farthest depth z_m
+    the ray ever measured, decaying in front of it; 1 where the ray never measured depth."""
+    return torch.where(z_max > 0, torch.exp(-decay_per_m * (z_max - z).clamp_min(0)), torch.ones_like(z))
+
+
+def training_losses(scene: DecomposedScene, out: dict, batch: dict, p, phase: str, generator) -> dict:
+    """The paper's loss terms for one batch (see the module docstring of ``reconstruct``)."""
+    w = p.losses
+    units = w.paper_units_per_metre
+    n_rays = batch["rgb"].shape[0]
+    losses = {"colour": (out["rgb"] - batch["rgb"]).abs().mean()}
+    valid = batch["depth"] > 0
+    losses["depth"] = ((out["depth"] - batch["depth"]).abs()[valid].mean() * units if valid.any()
+                       else out["depth"].sum() * 0)
+    eik = sparsity = out["rgb"].new_zeros(())
+    if phase != "background":
+        decay = w.sparsity_decay * units  # per metre
+        for k, samples in enumerate(out["object_samples"]):
+            if samples is None:
+                continue
+            ray_i, t, sigma, xo = samples
+            z_m = batch["z_max"][ray_i]
+            w_sp = sparsity_weight(z_m, t, decay)
+            sparsity = sparsity + (w_sp * (1 - torch.exp(-sigma / units))).sum() * (1024.0 / n_rays)
+            obj = scene.objects[k]
+            n = p.eikonal_points // 2
+            pick = torch.randint(0, len(xo), (min(n, len(xo)),), generator=generator).to(xo.device)
+            u = torch.rand(n, 3, generator=generator).to(xo.device)
+            pts = torch.cat([xo[pick].detach(), obj.lo + u * (obj.hi - obj.lo)])
+            h = obj.encoding.finest_voxel_m if isinstance(obj.encoding, GridEncoding) else 1e-3
+            g = obj.sdf_gradient(pts, h)
+            eik = eik + ((g.norm(dim=-1) - 1) ** 2).mean()
+    losses["eikonal"] = eik
+    losses["sparsity"] = sparsity
+    if phase == "joint" and scene.pose_twists.requires_grad and scene.pose_twists.shape[1] > 1:
+        xi = scene.pose_twists * scene.pose_free
+        losses["pose_smoothness"] = (xi[:, 1:] - xi[:, :-1]).abs().sum(-1).mean()
+    else:
+        losses["pose_smoothness"] = out["rgb"].new_zeros(())
+    losses["total"] = (w.colour * losses["colour"] + w.depth * losses["depth"] + w.eikonal * losses["eikonal"]
+                       + w.sparsity * losses["sparsity"] + w.pose_smoothness * losses["pose_smoothness"])
+    return losses
+
+
+def train(scene: DecomposedScene, data: TrainingData, p, device, progress, log) -> dict:
+    """The stage-wise optimisation. Returns the loss history {term: [per iteration]}."""
+    from stages.ray_sampling import MODES
+
+    if p.sampling not in ("foreground", "uniform"):
+        raise ValueError(f"reconstruct.sampling must be 'foreground' or 'uniform', got {p.sampling!r} (modes: {MODES})")
+    sched = p.schedule
+    sampler = RaySampler(data.labels.numpy(), data.robot.numpy(), p.object_fraction, p.seed, p.frames_per_batch)
+    gen = torch.Generator().manual_seed(p.seed)
+    history: dict[str, list] = {k: [] for k in ("total", "colour", "depth", "eikonal", "sparsity", "pose_smoothness", "phase")}
+    phases = [("background", sched.background_iterations, "background"),
+              ("objects", sched.object_iterations, "objects"),
+              ("joint", sched.joint_iterations, p.sampling)]
+    total = sum(n for _, n, _ in phases)
+    for phase, n_iter, mode in phases:
+        if n_iter <= 0:
+            continue
+        if phase == "background":
+            trainable = [scene.background]
+        elif phase == "objects":
+            trainable = list(scene.objects)
+        else:
+            trainable = [scene.background, *scene.objects]
+        for prm in scene.field_parameters():
+            prm.requires_grad_(False)
+        for m in trainable:
+            for prm in m.parameters():
+                prm.requires_grad_(True)
+        groups = _param_groups(trainable, sched)
+        poses_on = phase == "joint"
+        scene.pose_twists.requires_grad_(poses_on)
+        if poses_on:
+            groups.append({"params": [scene.pose_twists], "lr": sched.lr_poses, "base_lr": sched.lr_poses})
+        opt = torch.optim.Adam(groups, betas=(0.9, 0.99), eps=1e-15 if device.type == "cuda" else 1e-12)
+        share = sched.max_train_s * n_iter / total if sched.max_train_s > 0 else math.inf
+        start = time.monotonic()
+        bar = progress(range(n_iter), desc=f"reconstruct: {phase}", unit="it")
+        for it in bar:
+            # progress through the phase: by iterations, or by time under a wall-clock budget
+            elapsed = time.monotonic() - start
+            if elapsed >= share:
+                log.info("phase %s: wall-clock share %.0f s used up after %d of %d iterations", phase, share, it, n_iter)
+                break
+            frac = max(it / max(n_iter - 1, 1), elapsed / share)
+            if poses_on and frac >= 1 - sched.freeze_poses_last:
+                scene.pose_twists.requires_grad_(False)
+            decay = sched.lr_decay ** min(frac, 1.0)
+            for g in opt.param_groups:
+                g["lr"] = g["base_lr"] * decay
+            f, v, u = sampler.unravel(sampler.draw(mode, p.rays_per_batch))
+            batch = data.batch(f, v, u, device)
+            out = scene.render(batch["origins"], batch["dirs"], batch["frames"], p.samples, depth_hint=batch["depth"],
+                               generator=gen, with_objects=phase != "background")
+            losses = training_losses(scene, out, batch, p, phase, gen)
+            opt.zero_grad(set_to_none=True)
+            losses["total"].backward()
+            if scene.pose_twists.grad is not None:
+                scene.pose_twists.grad[:, 0] = 0
+            opt.step()
+            for k in history:
+                history[k].append(phase if k == "phase" else float(losses[k].detach()))
+            if it % 50 == 0 and hasattr(bar, "set_postfix"):
+                bar.set_postfix(loss=f"{history['total'][-1]:.4f}")
+        bar.close()
+        log.info("phase %s: %d iterations, last loss %.4f", phase, n_iter, history["total"][-1])
+    for prm in scene.parameters():
+        prm.requires_grad_(False)
+    return history
+
+
+# -- checkpoints ----------------------------------------------------------------------------
+
+def save_scene(scene: DecomposedScene, out: Path, p, bg_box, object_boxes: dict, object_ids: list[int],
+               kept: list[int], T_world_cam: np.ndarray) -> None:
+    """``scene.safetensors`` (every tensor) and ``scene.json`` (what rebuilds the modules, the
+    kept frames the pose parameters belong to, and the camera pose)."""
+    from safetensors.torch import save_file
+
+    out.mkdir(parents=True, exist_ok=True)
+    state = {k: v.detach().cpu().contiguous() for k, v in scene.state_dict().items()}
+    save_file(state, str(out / "scene.safetensors"))
+    meta = {"object_ids": object_ids, "background_box": bg_box,
+            "object_boxes": {str(k): object_boxes[k] for k in object_ids},
+            "frames": int(scene.T_init.shape[1]), "kept": list(map(int, kept)),
+            "T_world_cam": np.asarray(T_world_cam).tolist(),
+            "object_field": asdict(p.object_field), "background_field": asdict(p.background_field)}
+    (out / "scene.json").write_text(json.dumps(meta, indent=1))
+
+
+def load_scene(checkpoints: Path, device: str | torch.device = "cpu") -> tuple[DecomposedScene, dict]:
+    """The trained scene from a ``reconstruct`` checkpoint folder, and its ``scene.json``."""
+    from types import SimpleNamespace
+
+    from safetensors.torch import load_file
+
+    meta = json.loads((checkpoints / "scene.json").read_text())
+    ids = meta["object_ids"]
+    p = SimpleNamespace(object_field=SimpleNamespace(**meta["object_field"]),
+                        background_field=SimpleNamespace(**meta["background_field"]))
+    T0 = torch.eye(4).expand(len(ids), meta["frames"], 4, 4).clone()
+    scene = build_scene(p, meta["background_box"], [meta["object_boxes"][str(k)] for k in ids], T0)
+    scene.load_state_dict(load_file(str(checkpoints / "scene.safetensors")))
+    for prm in scene.parameters():
+        prm.requires_grad_(False)
+    return scene.to(device).eval(), meta
+
+
+def refined_poses(scene: DecomposedScene, kept: list[int], n_frames: int) -> np.ndarray:
+    """(K, n_frames, 4, 4) T_world_object for every recorded frame: a dropped frame (no object
+    moved) takes the pose of the last kept frame before it."""
+    with torch.no_grad():
+        T = scene.object_poses().cpu().double().numpy()
+    idx = np.searchsorted(np.asarray(kept), np.arange(n_frames), side="right") - 1
+    return T[:, np.clip(idx, 0, None)]
+
+
+def write_pose_tracks(out: Path, object_ids, poses: np.ndarray, stamps) -> None:
+    from stages.pose_tracks import write_pose_tracks as write
+
+    write(out, {k: list(poses[i]) for i, k in enumerate(object_ids)}, stamps,
+          "T_world_object, metres; refined by the reconstruction; object frame as in pose_init")
+
+
+# -- renderings -----------------------------------------------------------------------------
+
+@torch.no_grad()
+def render_rays_chunked(scene, origins, dirs, frames, counts, chunk=32768, depth_hint=None, **kw) -> dict:
+    """``scene.render`` without gradients and without jitter, ``chunk`` rays at a time."""
+    outs = []
+    for s in range(0, len(dirs), chunk):
+        hint = None if depth_hint is None else depth_hint[s:s + chunk]
+        o = scene.render(origins[s:s + chunk], dirs[s:s + chunk], frames[s:s + chunk], counts, jitter=False,
+                         depth_hint=hint, **kw)
+        outs.append({k: v for k, v in o.items() if k in ("rgb", "depth", "opacity", "field_opacity")})
+    return {k: torch.cat([o[k] for o in outs], dim=-1 if k == "field_opacity" else 0) for k in outs[0]}
+
+
+def projected_box_rect(T_world_object: np.ndarray, lo, hi, data: TrainingData, pad: int = 2):
+    """Pixel rectangle (u0, v0, u1, v1), exclusive ends, covering the object's box; None if off-image."""
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    world = corners @ T_world_object[:3, :3].T + T_world_object[:3, 3]
+    T = data.T_world_cam
+    cam = (world - T[:3, 3]) @ T[:3, :3]
+    if (cam[:, 2] <= 0.01).any():
+        return None
+    uv = cam[:, :2] / cam[:, 2:3] * [data.K[0, 0], data.K[1, 1]] + [data.K[0, 2], data.K[1, 2]]
+    w, h = data.size
+    u0, v0 = np.floor(uv.min(0)).astype(int) - pad
+    u1, v1 = np.ceil(uv.max(0)).astype(int) + pad + 1
+    u0, v0, u1, v1 = max(u0, 0), max(v0, 0), min(u1, w), min(v1, h)
+    return None if u0 >= u1 or v0 >= v1 else (u0, v0, u1, v1)
+
+
+def render_object_masks(scene, data: TrainingData, i: int, counts, device, arm_depth=None, threshold=0.5):
+    """(H, W) uint8 labels of kept frame ``i`` rendered as in the paper: objects' radiance 1,
+    background density 0; label k + 1 where object k's opacity exceeds ``threshold``. Pixels
+    where the arm (rendered depth ``arm_depth``, H x W metres, inf = none) is in front of the
+    object are 0 (the arm occludes it)."""
+    w, h = data.size
+    T = scene.object_poses(torch.tensor([i], device=device))[:, 0].cpu().double().numpy()
+    rects = [projected_box_rect(T[k], o.lo.cpu().numpy(), o.hi.cpu().numpy(), data) for k, o in enumerate(scene.objects)]
+    labels = np.zeros((h, w), np.uint8)
+    done = np.zeros((h, w), bool)
+    for r in rects:  # one object's rectangle at a time: its rays mostly meet that object alone
+        if r is None:
+            continue
+        todo = np.zeros((h, w), bool)
+        todo[r[1]:r[3], r[0]:r[2]] = True
+        todo &= ~done
+        done |= todo
+        vv, uu = np.nonzero(todo)
+        if len(vv):
+            _label_pixels(scene, data, i, counts, device, vv, uu, labels, arm_depth, threshold)
+    return labels
+
+
+def _label_pixels(scene, data, i, counts, device, vv, uu, labels, arm_depth, threshold) -> None:
+    dirs = data.dirs[vv, uu].to(device)
+    out = render_rays_chunked(scene, data.origin.to(device).expand(len(dirs), 3), dirs,
+                              torch.full((len(dirs),), i, dtype=torch.long, device=device), counts,
+                              with_background=False, object_colour_one=True)
+    op = out["field_opacity"][1:].cpu().numpy()  # (K, N)
+    best = op.argmax(0)
+    on = op.max(0) > threshold
+    if arm_depth is not None:
+        depth = (out["depth"] / out["opacity"].clamp_min(1e-6)).cpu().numpy()
+        on &= ~(arm_depth[vv, uu] < depth - 0.01)
+    labels[vv[on], uu[on]] = (best[on] + 1).astype(np.uint8)
+
+
+def render_masks(scene, data: TrainingData, object_ids, p, device, out: Path, arm_depth_dir: Path, progress) -> None:
+    """Rendered label PNGs (0 = none, id + 1 = object id) for every ``mask_frame_stride``-th kept frame."""
+    import imageio.v3 as iio
+    from types import SimpleNamespace
+
+    from stages.robot_masks import load_arm_depth
+
+    out.mkdir(parents=True, exist_ok=True)
+    counts = SimpleNamespace(background=0, near_depth=0, near_depth_m=0.0, object=p.mask_samples)
+    scene.update_occupancy()
+    lut = np.zeros(256, np.uint8)
+    for k, oid in enumerate(object_ids):
+        lut[k + 1] = oid + 1
+    for i in progress(range(0, len(data.kept), max(1, p.mask_frame_stride)), desc="reconstruct: render masks", unit="frame"):
+        t = data.kept[i]
+        labels = render_object_masks(scene, data, i, counts, device, load_arm_depth(arm_depth_dir, t))
+        iio.imwrite(out / f"{t:06d}.png", lut[labels])
+    scene.clear_occupancy()
+
+
+def write_previews(scene, data: TrainingData, p, device, out: Path, step: int = 2) -> None:
+    """``frame_NNNNNN.png``: observed and rendered colour and depth for a few kept frames."""
+    import imageio.v3 as iio
+    from matplotlib import colormaps
+
+    out.mkdir(parents=True, exist_ok=True)
+    w, h = data.size
+    vv, uu = np.mgrid[0:h:step, 0:w:step]
+    shape = vv.shape
+    vv, uu = vv.reshape(-1), uu.reshape(-1)
+    picks = np.linspace(0, len(data.kept) - 1, max(1, p.preview_frames)).round().astype(int)
+    cmap = colormaps["turbo"]
+    scene.update_occupancy()
+    for i in sorted(set(picks.tolist())):
+        dirs = data.dirs[vv, uu].to(device)
+        depth_obs = data.depth[i][vv, uu]
+        o = render_rays_chunked(scene, data.origin.to(device).expand(len(dirs), 3), dirs,
+                                torch.full((len(dirs),), i, dtype=torch.long, device=device), p.samples,
+                                depth_hint=depth_obs.to(device))
+        rgb = (o["rgb"].clamp(0, 1).cpu().numpy().reshape(*shape, 3) * 255).astype(np.uint8)
+        obs = data.rgb[i][vv, uu].numpy().reshape(*shape, 3)
+        lo, hi = np.percentile(data.z_max.numpy()[data.z_max.numpy() > 0], [1, 99])
+
+        def colour(d):
+            img = (cmap(np.clip((d - lo) / max(hi - lo, 1e-6), 0, 1))[..., :3] * 255).astype(np.uint8)
+            img[d <= 0] = 0
+            return img
+
+        d_obs = colour(depth_obs.numpy().reshape(shape))
+        d_ren = colour(o["depth"].cpu().numpy().reshape(shape))
+        grid = np.concatenate([np.concatenate([obs, rgb], 1), np.concatenate([d_obs, d_ren], 1)], 0)
+        iio.imwrite(out / f"frame_{data.kept[i]:06d}.png", grid)
+    scene.clear_occupancy()
+
+
+def plot_losses(history: dict, path: Path) -> None:
+    """Loss curves per term (log scale) with the phases shaded."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    x = np.arange(len(history["total"]))
+    for k in ("total", "colour", "depth", "eikonal", "sparsity", "pose_smoothness"):
+        y = np.asarray(history[k], dtype=float)
+        if (y > 0).any():
+            win = max(1, len(y) // 100)
+            ys = np.convolve(y, np.ones(win) / win, mode="same")
+            ax.plot(x, np.maximum(ys, 1e-8), label=k, lw=1)
+    phases = history["phase"]
+    start = 0
+    for j in range(1, len(phases) + 1):
+        if j == len(phases) or phases[j] != phases[start]:
+            ax.axvspan(start, j, alpha=0.08, color={"background": "C0", "objects": "C1", "joint": "C2"}[phases[start]])
+            ax.text((start + j) / 2, 1.0, phases[start], transform=ax.get_xaxis_transform(), ha="center", va="bottom", fontsize=8)
+            start = j
+    ax.set_yscale("log")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("loss")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+

@@ -1,0 +1,172 @@
+"""Unit tests of the reconstruction's pieces: VolSDF density, compositing, se(3), the sparsity
+weight, the ray sampler's rules, the fields' boxes and the object-frame transform."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from stages.decomposed_scene import DecomposedScene
+from stages.geometry import rotvec_to_matrix
+from stages.neural_fields import BackgroundField, ObjectSDF, laplace_cdf, volsdf_density
+from stages.ray_sampling import RaySampler
+from stages.reconstruct import BackgroundFieldParams, ObjectFieldParams, SampleCounts
+from stages.reconstruction import sparsity_weight
+from stages.se3 import se3_exp, se3_log, so3_exp
+from stages.volume_rendering import composite, ray_box_intersection, stratified_samples
+
+
+def test_volsdf_density_matches_the_papers_closed_form():
+    beta = torch.tensor(0.004)
+    d = torch.linspace(-0.03, 0.03, 201, dtype=torch.float64)
+    b = beta.double()
+    expected = torch.where(d < 0, (1 / b) * (1 - 0.5 * torch.exp(d / b)), (1 / (2 * b)) * torch.exp(-d / b))
+    assert torch.allclose(volsdf_density(d, b), expected, rtol=1e-10, atol=1e-10)
+    assert float(volsdf_density(torch.tensor(0.0), beta)) == pytest.approx(0.5 / 0.004)
+    assert float(laplace_cdf(torch.tensor(10.0), beta)) == pytest.approx(1.0)
+
+
+def _plain_volume_rendering(t, sigma, rgb, norms, last=1e-3):
+    """Textbook quadrature, written out with loops."""
+    R, S = t.shape
+    out_rgb, out_depth = torch.zeros(R, 3), torch.zeros(R)
+    for r in range(R):
+        T = 1.0
+        for i in range(S):
+            delta = (t[r, i + 1] - t[r, i] if i + 1 < S else last) * norms[r]
+            a = 1 - math.exp(-float(sigma[r, i]) * float(delta))
+            out_rgb[r] += T * a * rgb[r, i]
+            out_depth[r] += T * a * t[r, i]
+            T *= 1 - a
+    return out_rgb, out_depth
+
+
+def test_one_field_alone_is_plain_volume_rendering():
+    g = torch.Generator().manual_seed(0)
+    t, _ = torch.sort(torch.rand(4, 20, generator=g) * 2 + 0.5, -1)
+    sigma = torch.rand(4, 20, generator=g) * 30
+    rgb = torch.rand(4, 20, 3, generator=g)
+    norms = torch.rand(4, generator=g) + 1
+    out = composite(t, norms, sigma[None], rgb[None])
+    exp_rgb, exp_depth = _plain_volume_rendering(t, sigma, rgb, norms)
+    assert torch.allclose(out["rgb"], exp_rgb, atol=1e-5)
+    assert torch.allclose(out["depth"], exp_depth, atol=1e-5)
+
+
+def test_two_fields_share_the_weights_in_proportion_to_density():
+    g = torch.Generator().manual_seed(1)
+    t, _ = torch.sort(torch.rand(8, 32, generator=g) + 0.5, -1)
+    sig = torch.rand(2, 8, 32, generator=g) * 50
+    col = torch.rand(2, 8, 32, 3, generator=g)
+    norms = torch.ones(8)
+    out = composite(t, norms, sig, col)
+    both = composite(t, norms, sig.sum(0, keepdim=True), torch.zeros(1, 8, 32, 3))
+    # the summed density gives the same total weights; the fields' opacities add up to it
+    assert torch.allclose(out["weights"], both["weights"], atol=1e-6)
+    assert torch.allclose(out["field_opacity"].sum(0), out["opacity"], atol=1e-6)
+    # a field with zero density contributes nothing
+    zero = composite(t, norms, torch.stack([sig[0], torch.zeros_like(sig[0])]), col)
+    alone = composite(t, norms, sig[:1], col[:1])
+    assert torch.allclose(zero["rgb"], alone["rgb"], atol=1e-6)
+    assert float(zero["field_opacity"][1].abs().max()) == 0.0
+
+
+def test_se3_exp_log_round_trip_and_rotation_agrees_with_numpy():
+    g = torch.Generator().manual_seed(2)
+    xi = torch.randn(200, 6, generator=g, dtype=torch.float64) * torch.tensor([0.1] * 3 + [0.7] * 3, dtype=torch.float64)
+    xi = xi[xi[:, 3:].norm(dim=1) < 3.0]
+    assert torch.allclose(se3_log(se3_exp(xi)), xi, atol=1e-9)
+    tiny = xi * 1e-6
+    assert torch.allclose(se3_log(se3_exp(tiny)), tiny, atol=1e-14)
+    R = so3_exp(xi[:5, 3:]).numpy()
+    for k in range(5):
+        assert np.allclose(R[k], rotvec_to_matrix(xi[k, 3:].numpy()), atol=1e-12)
+    T = se3_exp(torch.tensor([[0.1, -0.2, 0.3, 0, 0, 0]], dtype=torch.float64))[0]
+    assert torch.allclose(T[:3, 3], torch.tensor([0.1, -0.2, 0.3], dtype=torch.float64))
+
+
+def test_sparsity_weight_is_one_behind_the_farthest_depth_and_decays_in_front():
+    z_m = torch.tensor([1.0, 1.0, 1.0, 0.0])
+    z = torch.tensor([1.2, 1.0, 0.99, 0.5])
+    w = sparsity_weight(z_m, z, 500.0)
+    assert w[0] == 1 and w[1] == 1 and w[3] == 1  # behind, on, and never measured
+    assert float(w[2]) == pytest.approx(math.exp(-5.0), rel=1e-4)
+
+
+def test_ray_sampler_rules():
+    F_, H, W = 3, 20, 30
+    labels = np.zeros((F_, H, W), np.uint8)
+    labels[0, 5:10, 5:10] = 1
+    labels[2, 12:16, 20:25] = 2
+    robot = np.zeros((F_, H, W), bool)
+    robot[:, 0:4, :] = True
+    robot[0, 5:7, 5:10] = True  # the arm over part of the object
+    s = RaySampler(labels, robot, 0.5, seed=0)
+    ever = (labels > 0).any(0)
+    for mode in ("background", "objects", "foreground", "uniform"):
+        f, v, u = s.unravel(s.draw(mode, 4000))
+        assert not robot[f, v, u].any(), mode
+        if mode == "background":
+            assert not ever[v, u].any()
+        if mode == "objects":
+            assert (labels[f, v, u] > 0).all()
+        if mode == "foreground":
+            inside = (labels[f, v, u] > 0).mean()
+            share = (labels > 0).sum() / robot.size
+            assert 0.45 < inside < 0.5 + share + 0.05
+    with pytest.raises(ValueError, match="unknown sampling mode"):
+        s.draw("everywhere", 10)
+    with pytest.raises(ValueError, match="empty"):
+        RaySampler(np.zeros_like(labels), robot).draw("objects", 10)
+
+
+def test_ray_box_intersection_and_stratified_samples():
+    o = torch.tensor([[0.0, 0.0, -1.0], [0.0, 2.0, -1.0]])
+    d = torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0]])
+    tn, tf, hit = ray_box_intersection(o, d, torch.tensor([-0.5, -0.5, -0.5]), torch.tensor([0.5, 0.5, 0.5]))
+    assert hit.tolist() == [True, False]
+    assert float(tn[0]) == pytest.approx(0.5) and float(tf[0]) == pytest.approx(1.5)
+    t = stratified_samples(tn[:1], tf[:1], 10, torch.Generator().manual_seed(0))
+    assert (t >= 0.5).all() and (t <= 1.5).all() and (t.diff(dim=-1) > 0).all()
+
+
+def test_object_field_starts_as_a_sphere_and_objects_move_with_their_poses():
+    p = ObjectFieldParams()
+    obj = ObjectSDF([-0.05] * 3, [0.05] * 3, p)
+    pts = torch.tensor([[0.0, 0.0, 0.0], [0.05, 0.0, 0.0]])
+    d = obj.sdf(pts).detach()
+    assert float(d[0]) == pytest.approx(-0.025, abs=1e-4)  # radius: half of the half-side
+    assert float(d[1]) == pytest.approx(0.025, abs=1e-4)
+    g = obj.sdf_gradient(torch.tensor([[0.02, 0.0, 0.0]]), 1e-3)
+    assert float(g.norm()) == pytest.approx(1.0, abs=1e-2)
+    bg = BackgroundField([-1.0] * 3, [1.0] * 3, BackgroundFieldParams())
+    # one frame: the object pushed 0.3 m along x; a ray along x through it sees its surface there
+    T = torch.eye(4).repeat(1, 2, 1, 1)
+    T[0, 1, 0, 3] = 0.3
+    scene = DecomposedScene(bg, [obj], T)
+    counts = SampleCounts(background=0, near_depth=0, object=256)
+    o = torch.tensor([[-0.5, 0.0, 0.0], [-0.5, 0.0, 0.0]])
+    dirs = torch.tensor([[1.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    with torch.no_grad():
+        scene.objects[0].log_beta.fill_(math.log(0.001))
+        out = scene.render(o, dirs, torch.tensor([0, 1]), counts, jitter=False, with_background=False)
+    depth = out["depth"] / out["opacity"]
+    assert out["opacity"].min() > 0.99
+    assert float(depth[0]) == pytest.approx(0.5 - 0.025, abs=0.003)
+    assert float(depth[1]) == pytest.approx(0.8 - 0.025, abs=0.003)
+
+
+def test_ray_sampler_draws_a_batch_from_a_few_frames():
+    F_, H, W = 50, 10, 10
+    labels = np.zeros((F_, H, W), np.uint8)
+    labels[::2, 2:5, 2:5] = 1
+    robot = np.zeros((F_, H, W), bool)
+    s = RaySampler(labels, robot, 0.5, seed=0, frames_per_batch=4)
+    for mode in ("background", "objects", "foreground", "uniform"):
+        f, v, u = s.unravel(s.draw(mode, 256))
+        assert len(set(f.tolist())) <= 4, mode
+        if mode == "objects":
+            assert (labels[f, v, u] == 1).all()
