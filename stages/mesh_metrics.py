@@ -1,0 +1,114 @@
+"""Mesh quality metrics, defined as in the paper's official code (DESIGN.md, "Evaluation
+definitions"): Chamfer distance, F-score and normal consistency between an estimated and a
+ground-truth mesh.
+
+Units: metres. Both meshes must already be in a common frame; nothing here fits an alignment.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import open3d as o3d
+import trimesh
+from scipy.spatial import cKDTree
+
+CHAMFER_SAMPLES = 30_000
+FSCORE_SAMPLES = 100_000
+FSCORE_VOXEL_M = 0.002
+FSCORE_THRESHOLD_M = 0.01
+
+
+def sample_surface(mesh: trimesh.Trimesh, count: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Points drawn uniformly by area on the surface of `mesh`, with the normal of the face
+    each one lies on.
+
+    Returns points (count, 3) in the mesh's units and unit normals (count, 3). The same seed
+    gives the same samples.
+    """
+    if len(mesh.faces) == 0 or mesh.area <= 0:
+        raise ValueError(f"cannot sample the surface of a mesh with {len(mesh.faces)} faces and area {mesh.area}")
+    points, face_index = trimesh.sample.sample_surface(mesh, count, seed=seed)
+    return np.asarray(points, dtype=np.float64), np.asarray(mesh.face_normals[face_index], dtype=np.float64)
+
+
+def voxel_downsample(points: np.ndarray, voxel_m: float) -> np.ndarray:
+    """One point per occupied voxel of edge `voxel_m` (the mean of the points in it).
+
+    points (N, 3) metres -> (M, 3) metres, M <= N.
+    """
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
+    return np.asarray(cloud.voxel_down_sample(voxel_m).points)
+
+
+def _nearest_distances(query: np.ndarray, reference: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distance (Q,) from each query point to its nearest reference point, and that point's index."""
+    distances, index = cKDTree(reference).query(query, k=1)
+    return distances, index
+
+
+def chamfer_distance(points_a: np.ndarray, points_b: np.ndarray) -> float:
+    """Two-way Chamfer distance between point sets (N, 3) and (M, 3) in metres.
+
+    The mean squared nearest-neighbour distance from a to b plus that from b to a, times 1000
+    (so in 1e-3 m²: 0.05 is about 5 mm RMS in each direction).
+    """
+    a_to_b, _ = _nearest_distances(points_a, points_b)
+    b_to_a, _ = _nearest_distances(points_b, points_a)
+    return float((np.mean(a_to_b**2) + np.mean(b_to_a**2)) * 1000.0)
+
+
+def fscore(points_a: np.ndarray, points_b: np.ndarray,
+           threshold_m: float = FSCORE_THRESHOLD_M) -> tuple[float, float, float]:
+    """F-score of estimated points a (N, 3) against true points b (M, 3), metres.
+
+    precision: fraction of a within `threshold_m` of some point of b; recall: fraction of b
+    within `threshold_m` of some point of a; F = 2PR / (P + R). Returns (fscore, precision,
+    recall). Callers voxel-downsample both sets first (`voxel_downsample`), so that the
+    fractions are per area rather than per sample.
+    """
+    a_to_b, _ = _nearest_distances(points_a, points_b)
+    b_to_a, _ = _nearest_distances(points_b, points_a)
+    precision = float(np.mean(a_to_b < threshold_m))
+    recall = float(np.mean(b_to_a < threshold_m))
+    f = 2.0 * precision * recall / (precision + recall) if precision + recall > 0 else 0.0
+    return f, precision, recall
+
+
+def normal_consistency(points_a: np.ndarray, normals_a: np.ndarray,
+                       points_b: np.ndarray, normals_b: np.ndarray) -> float:
+    """Mean absolute cosine between the normal at each point and the normal at its nearest
+    neighbour in the other set, averaged over both directions.
+
+    points_* (N, 3) / (M, 3) metres, normals_* unit vectors of the same shapes. 1 for identical
+    surfaces; the absolute value makes it blind to how each mesh orients its faces.
+    """
+    _, a_to_b = _nearest_distances(points_a, points_b)
+    _, b_to_a = _nearest_distances(points_b, points_a)
+    cos_a = np.abs(np.sum(normals_a * normals_b[a_to_b], axis=1))
+    cos_b = np.abs(np.sum(normals_b * normals_a[b_to_a], axis=1))
+    return float((cos_a.mean() + cos_b.mean()) / 2.0)
+
+
+def mesh_metrics(mesh_est: trimesh.Trimesh, mesh_gt: trimesh.Trimesh, seed: int = 0) -> dict[str, float]:
+    """Chamfer distance, F-score (with its precision and recall) and normal consistency of an
+    estimated mesh against the ground truth, both in metres in a common frame.
+
+    Chamfer and normal consistency use 30k surface samples per mesh; the F-score uses 100k
+    samples per mesh voxel-downsampled at 2 mm, threshold 1 cm. The two meshes get independent
+    sample streams derived from `seed`, so a mesh compared with a shifted copy of itself does
+    not see the same sample pattern twice.
+    """
+    seeds = [int(s.generate_state(1)[0]) for s in np.random.SeedSequence(seed).spawn(4)]
+    points_est, normals_est = sample_surface(mesh_est, CHAMFER_SAMPLES, seeds[0])
+    points_gt, normals_gt = sample_surface(mesh_gt, CHAMFER_SAMPLES, seeds[1])
+    dense_est, _ = sample_surface(mesh_est, FSCORE_SAMPLES, seeds[2])
+    dense_gt, _ = sample_surface(mesh_gt, FSCORE_SAMPLES, seeds[3])
+    f, precision, recall = fscore(voxel_downsample(dense_est, FSCORE_VOXEL_M),
+                                  voxel_downsample(dense_gt, FSCORE_VOXEL_M), FSCORE_THRESHOLD_M)
+    return {
+        "chamfer": chamfer_distance(points_est, points_gt),
+        "fscore": f,
+        "precision": precision,
+        "recall": recall,
+        "normal_consistency": normal_consistency(points_est, normals_est, points_gt, normals_gt),
+    }

@@ -1,0 +1,221 @@
+"""Mesh metrics and mesh extraction: unit tests on analytic shapes (spheres, boxes)."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+import trimesh
+from PIL import Image
+
+from stages.mesh_extraction import (
+    average_radiance_colours,
+    extract_isosurface,
+    remove_small_components,
+    render_turntable,
+    save_mesh,
+)
+from stages.mesh_metrics import CHAMFER_SAMPLES, mesh_metrics, sample_surface
+
+RADIUS = 0.05
+
+
+@pytest.fixture(scope="module")
+def sphere() -> trimesh.Trimesh:
+    return trimesh.creation.icosphere(subdivisions=5, radius=RADIUS)
+
+
+def shifted(mesh: trimesh.Trimesh, dx: float) -> trimesh.Trimesh:
+    moved = mesh.copy()
+    moved.apply_translation([dx, 0.0, 0.0])
+    return moved
+
+
+def distance_to_sphere(points: np.ndarray, centre, radius: float) -> np.ndarray:
+    return np.abs(np.linalg.norm(points - np.asarray(centre), axis=1) - radius)
+
+
+def test_sample_surface_is_seeded(sphere):
+    a, na = sample_surface(sphere, 1000, seed=3)
+    b, nb = sample_surface(sphere, 1000, seed=3)
+    c, _ = sample_surface(sphere, 1000, seed=4)
+    assert a.shape == na.shape == (1000, 3)
+    assert np.array_equal(a, b) and np.array_equal(na, nb) and not np.array_equal(a, c)
+
+
+def test_chamfer_of_a_shifted_sphere_matches_the_analytic_value(sphere):
+    # For p uniform on a sphere of radius r, the squared distance to the same sphere shifted by s
+    # has mean exactly s^2/3: with u = cos(theta) uniform on [-1, 1], E[sqrt(r^2+s^2-2rsu)] =
+    # r + s^2/(3r). Nearest neighbours are taken among N samples of the other surface rather
+    # than the surface itself, which adds the mean squared distance to the nearest point of a
+    # planar Poisson process of density N / (4 pi r^2): 1/(pi density) = 4 r^2 / N.
+    s = 0.003
+    sampling = 4 * RADIUS**2 / CHAMFER_SAMPLES
+    analytic = 2 * (s**2 / 3 + sampling) * 1000
+
+    # The same quantity by another route: samples' analytic distances to the true spheres.
+    on_est, _ = sample_surface(shifted(sphere, s), 200_000, seed=11)
+    on_gt, _ = sample_surface(sphere, 200_000, seed=12)
+    numeric = (np.mean(distance_to_sphere(on_est, [0, 0, 0], RADIUS) ** 2)
+               + np.mean(distance_to_sphere(on_gt, [s, 0, 0], RADIUS) ** 2) + 2 * sampling) * 1000
+    assert numeric == pytest.approx(analytic, rel=0.03)
+
+    chamfer = mesh_metrics(shifted(sphere, s), sphere)["chamfer"]
+    assert chamfer == pytest.approx(analytic, rel=0.10)
+    assert chamfer == pytest.approx(numeric, rel=0.10)
+
+
+def test_fscore_is_one_for_a_small_shift_and_matches_the_spherical_zone_for_a_large_one(sphere):
+    small = mesh_metrics(shifted(sphere, 0.003), sphere)
+    assert small["fscore"] == small["precision"] == small["recall"] == 1.0
+
+    # Points of one sphere within tau of the other shifted by s form a zone between two planes
+    # normal to the shift, and a zone's area is proportional to its height (Archimedes):
+    # |sqrt(r^2+s^2-2rsu) - r| < tau  <=>  u in ((s^2-2r tau-tau^2)/(2rs), (s^2+2r tau-tau^2)/(2rs)).
+    r, s, tau = RADIUS, 0.02, 0.01
+    low = np.clip((s**2 - 2 * r * tau - tau**2) / (2 * r * s), -1, 1)
+    high = np.clip((s**2 + 2 * r * tau - tau**2) / (2 * r * s), -1, 1)
+    expected = (high - low) / 2  # precision = recall by symmetry, so F equals it too
+    large = mesh_metrics(shifted(sphere, s), sphere)
+    for key in ("fscore", "precision", "recall"):
+        assert large[key] == pytest.approx(expected, abs=0.05)
+    assert large["fscore"] < 0.6
+
+
+def test_identical_spheres_are_consistent(sphere):
+    metrics = mesh_metrics(sphere, sphere)
+    assert metrics["normal_consistency"] == pytest.approx(1.0, abs=0.01)
+    assert metrics["chamfer"] < 0.001 and metrics["fscore"] == 1.0
+    # Blind to face orientation: a mesh with flipped faces is as consistent.
+    flipped = sphere.copy()
+    flipped.invert()
+    assert mesh_metrics(flipped, sphere)["normal_consistency"] == pytest.approx(1.0, abs=0.01)
+
+
+def sphere_sdf(centre, radius):
+    centre = np.asarray(centre, dtype=np.float32)
+    return lambda p: np.linalg.norm(p - centre, axis=1) - radius
+
+
+def box_sdf(centre, half):
+    centre, half = np.asarray(centre, dtype=np.float32), np.asarray(half, dtype=np.float32)
+
+    def sdf(p):
+        q = np.abs(p - centre) - half
+        return np.linalg.norm(np.maximum(q, 0), axis=1) + np.minimum(q.max(axis=1), 0)
+    return sdf
+
+
+VOXEL = 0.002
+
+
+def check_outward(mesh: trimesh.Trimesh, centre) -> None:
+    assert mesh.volume > 0
+    outward = np.sum(mesh.vertex_normals * (mesh.vertices - np.asarray(centre)), axis=1) > 0
+    assert outward.mean() > 0.99
+
+
+def test_isosurface_of_a_sphere():
+    # The centre puts grid points exactly on the surface, which once left degenerate faces.
+    centre = [0.01, 0.0, 0.0]
+    mesh = extract_isosurface(sphere_sdf(centre, RADIUS), [-0.06, -0.06, -0.06], [0.08, 0.06, 0.06], VOXEL)
+    assert distance_to_sphere(mesh.vertices, centre, RADIUS).max() < VOXEL
+    assert mesh.volume == pytest.approx(4 / 3 * np.pi * RADIUS**3, rel=0.03)
+    assert mesh.is_watertight
+    check_outward(mesh, centre)
+    # The chunked evaluation gives the same grid.
+    small_chunks = extract_isosurface(sphere_sdf(centre, RADIUS), [-0.06, -0.06, -0.06],
+                                      [0.08, 0.06, 0.06], VOXEL, chunk=5000)
+    assert np.array_equal(small_chunks.vertices, mesh.vertices)
+    assert np.array_equal(small_chunks.faces, mesh.faces)
+
+
+def test_isosurface_of_a_box():
+    centre, half = [0.003, -0.01, 0.02], [0.04, 0.03, 0.02]
+    sdf = box_sdf(centre, half)
+    mesh = extract_isosurface(sdf, [-0.05, -0.05, -0.01], [0.05, 0.03, 0.05], VOXEL)
+    assert np.abs(sdf(mesh.vertices.astype(np.float32))).max() < VOXEL
+    assert mesh.volume == pytest.approx(8 * np.prod(half), rel=0.03)
+    check_outward(mesh, centre)
+
+
+def test_isosurface_is_none_without_a_surface():
+    assert extract_isosurface(lambda p: np.linalg.norm(p, axis=1) + 0.01, [-0.05] * 3, [0.05] * 3, VOXEL) is None
+
+
+def test_isosurface_says_when_the_field_returns_the_wrong_shape():
+    with pytest.raises(ValueError, match=r"\(N,\) signed distances"):
+        extract_isosurface(lambda p: np.zeros((len(p), 2)), [-0.05] * 3, [0.05] * 3, VOXEL)
+
+
+def with_colours(mesh: trimesh.Trimesh, rgb) -> trimesh.Trimesh:
+    mesh.visual.vertex_colors = np.tile(np.array([*rgb, 255], dtype=np.uint8), (len(mesh.vertices), 1))
+    return mesh
+
+
+def test_remove_small_components_drops_the_small_sphere_only():
+    big = with_colours(trimesh.creation.icosphere(3, radius=0.05), (200, 10, 10))
+    medium = with_colours(trimesh.creation.icosphere(2, radius=0.015), (10, 200, 10))
+    medium.apply_translation([0.1, 0.0, 0.0])
+    small = with_colours(trimesh.creation.icosphere(2, radius=0.003), (10, 10, 200))
+    # Far away, so that 10% of the whole mesh's diagonal would also remove the medium sphere.
+    small.apply_translation([0.5, 0.0, 0.0])
+    mesh = trimesh.util.concatenate([big, medium, small])
+
+    cleaned = remove_small_components(mesh, min_diameter_fraction=0.1)
+    kept = trimesh.util.concatenate([big, medium])
+    assert np.allclose(cleaned.vertices, kept.vertices)
+    assert np.array_equal(cleaned.faces, kept.faces)
+    assert np.array_equal(cleaned.visual.vertex_colors, kept.visual.vertex_colors)
+
+
+def test_average_radiance_colours_average_over_directions():
+    rng = np.random.default_rng(0)
+    vertices = rng.uniform(0, 1, (37, 3)).astype(np.float32)
+    view_dirs = np.array([[1, 0, 0], [0, 2, 0], [0, 0, -1], [1, 1, 0]], dtype=np.float32)
+    calls = []
+
+    def radiance(points, dirs):
+        calls.append(len(points))
+        return np.clip(points * (dirs + 1) / 2, 0, 1)
+
+    colours = average_radiance_colours(vertices, view_dirs, radiance, chunk=10)
+    unit = view_dirs / np.linalg.norm(view_dirs, axis=1, keepdims=True)
+    expected = np.mean([np.clip(vertices * (d + 1) / 2, 0, 1) for d in unit], axis=0)
+    assert colours.dtype == np.uint8 and colours.shape == (37, 3)
+    assert np.abs(colours.astype(int) - np.round(expected * 255)).max() <= 1
+    assert max(calls) <= 10 and sum(calls) == 37 * 4
+
+
+def test_render_turntable_writes_the_views_side_by_side(tmp_path):
+    mesh = with_colours(trimesh.creation.box([0.1, 0.06, 0.04]), (220, 40, 40))
+    path = tmp_path / "turntable.png"
+    render_turntable(mesh, path, views=4, size=64)
+    image = np.asarray(Image.open(path).convert("RGB"))
+    assert image.shape == (64, 256, 3)
+    for view in np.split(image, 4, axis=1):
+        foreground = np.any(view != 255, axis=2)
+        assert 0.1 < foreground.mean() < 0.9
+        pixels = view[foreground].astype(int)
+        assert np.all(pixels[:, 0] >= pixels[:, 1])  # red, shaded
+
+
+def test_render_turntable_is_fast_on_a_large_mesh(tmp_path):
+    mesh = trimesh.creation.icosphere(subdivisions=5, radius=RADIUS)  # 20480 faces: decimated
+    path = tmp_path / "turntable.png"
+    start = time.perf_counter()
+    render_turntable(mesh, path)
+    assert time.perf_counter() - start < 10.0  # about 1 s here; slack for a loaded machine
+    image = np.asarray(Image.open(path).convert("RGB"))
+    assert image.shape == (256, 8 * 256, 3)
+    assert np.any(image != 255, axis=2).mean() > 0.3
+
+
+def test_save_mesh_keeps_vertex_colours(tmp_path):
+    mesh = with_colours(trimesh.creation.icosphere(2, radius=RADIUS), (12, 34, 56))
+    save_mesh(mesh, tmp_path / "mesh" / "object.ply", tmp_path / "mesh" / "object.glb")
+    ply = trimesh.load(tmp_path / "mesh" / "object.ply", process=False)
+    assert np.array_equal(ply.visual.vertex_colors[:, :3], mesh.visual.vertex_colors[:, :3])
+    glb = trimesh.load(tmp_path / "mesh" / "object.glb", force="mesh", process=False)
+    assert len(glb.faces) == len(mesh.faces)
