@@ -24,12 +24,7 @@ test-fast: setup
 # The main job on the embedded default config. Until the `evaluate` stage exists it runs
 # whatever DAG there is, and says so.
 reconstruct: setup
-	@if $(POKE) dag --has evaluate; then \
-		$(POKE) run evaluate $(ARGS) && cat "$$($(POKE) show evaluate --path)"/tables/*.md; \
-	else \
-		echo "make reconstruct: no 'evaluate' stage yet; running the whole DAG that exists:"; \
-		$(POKE) run $(ARGS); \
-	fi
+	$(POKE) run evaluate $(ARGS) && cat "$$($(POKE) show evaluate --path $(ARGS))"/tables/reconstruction.md
 
 status: setup
 	$(POKE) status $(ARGS)

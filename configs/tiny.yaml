@@ -19,3 +19,19 @@ scene:
     region_max: [0.6, 0.08]
 poking:
   iterations: 2
+reconstruct:
+  rays_per_batch: 512
+  eikonal_points: 256
+  samples:
+    background: 24
+    near_depth: 8
+    object: 24
+  schedule:
+    background_iterations: 80
+    object_iterations: 80
+    joint_iterations: 160
+  mask_samples: 32
+  preview_frames: 2
+mesh:
+  voxel_m: 0.002
+  colour_views: 8

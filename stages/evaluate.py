@@ -1,10 +1,16 @@
 """Stage ``evaluate``: the system's figures against the simulator's ground truth.
 
-This first part scores the initial masks and pose tracks (metrics under ``init``): per
-discovered object, the mask IoU accumulated over the frames where it has a mask, and the
-pose errors relative to the first frame (mean and max over the kept frames). Objects are
-matched to the ground-truth object their masks overlap most. ``tables/init.md``
-prints the table.
+Definitions as in ``DESIGN.md`` (the paper's official code). Discovered objects are matched
+to the ground-truth object their initial masks overlap most. Per object:
+- ``init``: mask IoU of the flow masks (accumulated over the frames where the object has a
+  mask) and the pose errors of ``pose_init``;
+- the reconstruction: pose errors of the refined tracks (relative to the first frame; mean
+  and max over the kept frames), Chamfer distance, F-score at 1 cm and normal consistency of
+  the mesh against the true model (both put in the world at the first frame with their own
+  poses, no alignment fitted), and the IoU of the rendered masks over all rendered frames;
+- discovery: movable objects found, immovable proposals pruned.
+``tables/init.md`` and ``tables/reconstruction.md`` (+ ``.csv``) print them like the paper's
+Tables I and II.
 """
 
 from __future__ import annotations
@@ -17,6 +23,37 @@ from pipeline import Stage
 @dataclass
 class EvaluateParams:
     min_match_overlap: float = 0.3  # share of an object's mask pixels on the matched true object
+    mesh_seed: int = 0
+
+
+def match_objects(ours: dict, seg: dict, label_of_name: dict, object_ids, min_overlap: float, log) -> dict:
+    """Discovered object id -> ground-truth name (most overlapped by its initial masks)."""
+    import numpy as np
+
+    out = {}
+    for obj in object_ids:
+        k = obj + 1
+        frames = [t for t in ours if (ours[t] == k).any()]
+        counts = {name: sum(int(((ours[t] == k) & (seg[t] == lab)).sum()) for t in frames)
+                  for name, lab in label_of_name.items()}
+        total = sum(int((ours[t] == k).sum()) for t in frames)
+        name = max(counts, key=counts.get)
+        if total == 0 or counts[name] < min_overlap * total:
+            log.warning("object %s matches no ground-truth object (best: %s, %d of %d px)", obj, name, counts[name], total)
+            continue
+        out[obj] = name
+    return out
+
+
+def pose_errors(track, gt_poses, name: str, kept) -> dict:
+    import numpy as np
+
+    from stages.metrics import relative_pose_errors
+
+    rot, trans = relative_pose_errors([np.asarray(track[t]) for t in kept],
+                                      [np.array(gt_poses[t]["T_world_object"][name]) for t in kept])
+    return {"rot_mean_deg": round(float(rot.mean()), 3), "rot_max_deg": round(float(rot.max()), 3),
+            "trans_mean_cm": round(float(trans.mean()), 3), "trans_max_cm": round(float(trans.max()), 3)}
 
 
 def run(ctx) -> None:
@@ -24,56 +61,102 @@ def run(ctx) -> None:
 
     import imageio.v3 as iio
     import numpy as np
+    import trimesh
 
-    from stages.metrics import accumulated_iou, relative_pose_errors
+    from stages.mesh_metrics import mesh_metrics
+    from stages.metrics import accumulated_iou
+    from stages.pose_tracks import read_pose_tracks
 
     p: EvaluateParams = ctx.params.evaluate
     gt_dir, masks_dir = ctx.inputs["gt"], ctx.inputs["masks"]
     gt = json.loads((gt_dir / "gt.json").read_text())
     gt_poses = json.loads((gt_dir / "poses.json").read_text())["frames"]
     kept = json.loads(ctx.inputs["frames"].read_text())["kept"]
-    est = json.loads((ctx.inputs["poses"] / "poses.json").read_text())["objects"]
+    init = read_pose_tracks(ctx.inputs["poses"])
+    refined = read_pose_tracks(ctx.inputs["recon_poses"])
     label_of_name = {o["name"]: o["label"] for o in gt["objects"]}
+    model_of_name = {o["name"]: o["model"] for o in gt["objects"]}
     seg = {t: iio.imread(gt_dir / "segmentation" / f"{t:06d}.png") for t in kept}
     ours = {t: iio.imread(masks_dir / f"{t:06d}.png") for t in kept}
-    results = {}
-    for obj, track in sorted(est.items(), key=lambda kv: int(kv[0])):
-        k = int(obj) + 1
+    rendered_dir = ctx.inputs["recon_masks"]
+    rendered = {t: iio.imread(rendered_dir / f"{t:06d}.png") for t in kept if (rendered_dir / f"{t:06d}.png").exists()}
+    names = match_objects(ours, seg, label_of_name, sorted(init), p.min_match_overlap, ctx.log)
+    init_results, results = {}, {}
+    t0 = kept[0]
+    for obj, name in names.items():
+        k, lab = obj + 1, label_of_name[name]
         frames = [t for t in kept if (ours[t] == k).any()]
-        counts = {name: sum(int(((ours[t] == k) & (seg[t] == lab)).sum()) for t in frames)
-                  for name, lab in label_of_name.items()}
-        total = sum(int((ours[t] == k).sum()) for t in frames)
-        name = max(counts, key=counts.get)
-        if counts[name] < p.min_match_overlap * total:
-            ctx.log.warning("object %s matches no ground-truth object (best: %s, %d px)", obj, name, counts[name])
-            continue
-        lab = label_of_name[name]
-        iou = accumulated_iou((ours[t] == k, seg[t] == lab) for t in frames)
-        T_est = [np.array(track[t]["T_world_object"]) for t in kept]
-        T_gt = [np.array(gt_poses[t]["T_world_object"][name]) for t in kept]
-        rot, trans = relative_pose_errors(T_est, T_gt)
-        results[name] = {
-            "proposal": int(obj), "mask_iou": round(iou, 4), "mask_frames": len(frames),
-            "rot_mean_deg": round(float(rot.mean()), 3), "rot_max_deg": round(float(rot.max()), 3),
-            "trans_mean_cm": round(float(trans.mean()), 3), "trans_max_cm": round(float(trans.max()), 3),
-        }
+        init_results[name] = {"proposal": obj, "mask_iou": round(accumulated_iou((ours[t] == k, seg[t] == lab) for t in frames), 4),
+                              "mask_frames": len(frames), **pose_errors(init[obj], gt_poses, name, kept)}
+        r = {"proposal": obj, **pose_errors(refined[obj], gt_poses, name, kept)}
+        mesh_path = ctx.inputs["meshes"] / f"object_{obj}.ply"
+        if mesh_path.exists():
+            est = trimesh.load(mesh_path, force="mesh", process=False)
+            est.apply_transform(refined[obj][t0])
+            true = trimesh.load(gt_dir / model_of_name[name], force="mesh", process=False)
+            true.apply_transform(np.array(gt_poses[t0]["T_world_object"][name]))
+            r.update({k2: round(v, 4) for k2, v in mesh_metrics(est, true, seed=p.mesh_seed).items()})
+        else:
+            r.update({"chamfer": None, "fscore": None, "normal_consistency": None})
+        r["mask_iou"] = round(accumulated_iou((rendered[t] == k, seg[t] == lab) for t in rendered), 4)
+        r["mask_frames"] = len(rendered)
+        results[name] = r
+    proposals = gt.get("proposals", {})
+    movable = [pid for pid, v in proposals.items() if v["movable"]]
+    immovable = [pid for pid, v in proposals.items() if not v["movable"]]
+    discovery = {"movable_found": sum(1 for pid in movable if int(pid) in init),
+                 "movable": len(movable),
+                 "immovable_pruned": sum(1 for pid in immovable if int(pid) not in init),
+                 "immovable": len(immovable)}
     tables = ctx.outputs["tables"]
     tables.mkdir()
+    write_tables(tables, init_results, results, discovery)
+    ctx.metrics["init"] = {"objects": init_results}
+    ctx.metrics["objects"] = results
+    ctx.metrics["discovery"] = discovery
+    print((tables / "reconstruction.md").read_text())
+
+
+def _f(v, fmt):
+    return "—" if v is None else format(v, fmt)
+
+
+def write_tables(tables, init_results: dict, results: dict, discovery: dict) -> None:
     rows = ["| object | mask IoU | rotation mean / max (deg) | translation mean / max (cm) |", "|---|---|---|---|"]
-    for name, r in results.items():
+    for name, r in init_results.items():
         rows.append(f"| {name} | {r['mask_iou']:.3f} | {r['rot_mean_deg']:.2f} / {r['rot_max_deg']:.2f} | "
                     f"{r['trans_mean_cm']:.2f} / {r['trans_max_cm']:.2f} |")
     (tables / "init.md").write_text("Initial masks and poses (flow masks; scene flow + least squares + ICP)\n\n"
                                     + "\n".join(rows) + "\n")
-    ctx.metrics["init"] = {"objects": results}
-    print("\n".join(rows))
+    lines = ["Table I: object pose errors over the kept frames (relative to the first frame)", "",
+             "| object | method | rotation mean / max (deg) | translation mean / max (cm) |", "|---|---|---|---|"]
+    csv = ["object,method,rot_mean_deg,rot_max_deg,trans_mean_cm,trans_max_cm,chamfer,fscore,normal_consistency,mask_iou"]
+    for name, r in results.items():
+        i = init_results[name]
+        for method, x in (("init", i), ("ours", r)):
+            lines.append(f"| {name} | {method} | {x['rot_mean_deg']:.2f} / {x['rot_max_deg']:.2f} | "
+                         f"{x['trans_mean_cm']:.2f} / {x['trans_max_cm']:.2f} |")
+        csv.append(f"{name},init,{i['rot_mean_deg']},{i['rot_max_deg']},{i['trans_mean_cm']},{i['trans_max_cm']},,,,{i['mask_iou']}")
+        csv.append(f"{name},ours,{r['rot_mean_deg']},{r['rot_max_deg']},{r['trans_mean_cm']},{r['trans_max_cm']},"
+                   f"{r.get('chamfer')},{r.get('fscore')},{r.get('normal_consistency')},{r['mask_iou']}")
+    lines += ["", "Table II: geometry and segmentation (C.D. x1000 m², F-score at 1 cm, N.C.; mask IoU: init = flow masks, ours = rendered)", "",
+              "| object | C.D. | F-score | N.C. | mask IoU init | mask IoU ours |", "|---|---|---|---|---|---|"]
+    for name, r in results.items():
+        lines.append(f"| {name} | {_f(r.get('chamfer'), '.4f')} | {_f(r.get('fscore'), '.3f')} | "
+                     f"{_f(r.get('normal_consistency'), '.3f')} | {init_results[name]['mask_iou']:.3f} | {r['mask_iou']:.3f} |")
+    d = discovery
+    lines += ["", f"Discovery: movable objects found {d['movable_found']}/{d['movable']}, "
+                  f"immovable proposals pruned {d['immovable_pruned']}/{d['immovable']}"]
+    (tables / "reconstruction.md").write_text("\n".join(lines) + "\n")
+    (tables / "reconstruction.csv").write_text("\n".join(csv) + "\n")
 
 
 STAGE = Stage(
     name="evaluate",
     run=run,
-    inputs={"gt": "poke.gt", "masks": "masks.masks", "poses": "pose_init.poses", "frames": "frames.frames"},
+    inputs={"gt": "poke.gt", "masks": "masks.masks", "poses": "pose_init.poses", "frames": "frames.frames",
+            "recon_poses": "reconstruct.poses", "recon_masks": "reconstruct.masks", "meshes": "mesh.meshes"},
     params={"evaluate": EvaluateParams},
     outputs={"tables": "tables"},
-    description="metrics against the simulator's ground truth (init masks and poses so far)",
+    description="metrics against the simulator's ground truth: init and reconstruction, shaped like the paper's tables",
 )

@@ -7,6 +7,7 @@ import json
 import subprocess
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from conftest import POKE_CMD, REPO
@@ -149,6 +150,20 @@ def test_robot_masks_match_the_simulators_segmentation_of_the_arm(tiny_store):
     assert tp > 1000
     assert tp / (tp + fn) > 0.99  # every arm pixel is masked
     assert tp / (tp + fp) > 0.95  # the rest: arm parts hidden behind the object
+    # the rendered arm depth agrees with the recorded depth where the arm is seen
+    from stages.recording import Recording
+    from stages.robot_masks import load_arm_depth
+
+    rec = Recording(Path(_show(tiny_store, "poke")["path"]) / "recording.mcap")
+    depth_dir = Path(_show(tiny_store, "robot_masks")["path"]) / "depth"
+    diffs = []
+    for f in files[::3]:
+        i = int(f.stem)
+        arm, measured = load_arm_depth(depth_dir, i), rec.frame(i).depth
+        seen = (iio.imread(gt / f.name) == 255) & np.isfinite(arm) & np.isfinite(measured) & (measured > 0)
+        diffs.append(np.abs(arm[seen] - measured[seen]))
+    diffs = np.concatenate(diffs)
+    assert len(diffs) > 500 and np.median(diffs) < 0.01
 
 
 @pytest.mark.slow
@@ -206,3 +221,31 @@ def test_initial_masks_and_poses_are_scored_against_ground_truth(tiny_store):
     assert len(tum) == _show(tiny_store, "poke")["metrics"]["frames"] and len(tum[0].split()) == 8
     table = (Path(_show(tiny_store, "evaluate")["path"]) / "tables" / "init.md").read_text()
     assert "| box |" in table
+
+
+@pytest.mark.slow
+def test_tiny_reconstruction_learns_and_its_mesh_lies_on_the_box(tiny_store):
+    import trimesh
+
+    _poke(tiny_store, "run", "evaluate", *TINY)
+    rec = _show(tiny_store, "reconstruct")
+    history = json.loads((Path(rec["path"]) / "previews" / "losses.json").read_text())
+    joint = [x for x, ph in zip(history["total"], history["phase"]) if ph == "joint"]
+    assert len(joint) == 160
+    assert np.mean(joint[-20:]) < 0.8 * np.mean(joint[:20])  # the loss falls
+    ckpt = Path(rec["path"]) / "checkpoints"
+    assert (ckpt / "scene.safetensors").stat().st_size > 10_000 and (ckpt / "scene.json").exists()
+    assert len(list((Path(rec["path"]) / "masks").glob("*.png"))) == _show(tiny_store, "frames")["metrics"]["kept"]
+    assert (Path(rec["path"]) / "previews" / "losses.png").stat().st_size > 1000
+    mesh_dir = Path(_show(tiny_store, "mesh")["path"]) / "meshes"
+    mesh = trimesh.load(mesh_dir / "object_0.ply", force="mesh")
+    assert len(mesh.faces) > 500 and (mesh_dir / "object_0.glb").exists() and (mesh_dir / "object_0_turntable.png").exists()
+    ev = _show(tiny_store, "evaluate")["metrics"]
+    box = ev["objects"]["box"]
+    assert set(box) >= {"rot_mean_deg", "rot_max_deg", "trans_mean_cm", "trans_max_cm", "chamfer", "fscore",
+                        "normal_consistency", "mask_iou"}
+    assert box["fscore"] > 0.3 and box["chamfer"] < 1.0  # near the true box (loose: a tiny, short run)
+    assert box["mask_iou"] > 0.5
+    assert ev["discovery"] == {"movable_found": 1, "movable": 1, "immovable_pruned": 0, "immovable": 0}
+    table = (Path(_show(tiny_store, "evaluate")["path"]) / "tables" / "reconstruction.md").read_text()
+    assert "| box | ours |" in table and "Table II" in table
