@@ -6,7 +6,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 POKE   := $(BIN)/poke
 
-.PHONY: setup test test-fast reconstruct status bench bench-discovery clean-venv
+.PHONY: setup test test-fast reconstruct status bench bench-discovery bench-recon clean-venv
 
 setup: $(STAMP)
 
@@ -34,6 +34,9 @@ bench: setup
 
 bench-discovery: setup
 	$(BIN)/python bench/discovery.py --json bench/out/discovery.json
+
+bench-recon: setup
+	$(BIN)/python bench/recon_speed.py $(ARGS)
 
 clean-venv:
 	rm -rf $(VENV)

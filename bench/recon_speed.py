@@ -5,7 +5,8 @@ under equal wall-clock training budgets.
                                           [--json bench/out/recon_speed.json]
 
 For each variant and budget, `poke run evaluate -s reconstruct.schedule.max_train_s=B`
-(every upstream version is shared, so only `reconstruct`, `mesh` and `evaluate` run). It
+(every upstream version is shared, so only `reconstruct`, `mesh` and `evaluate` run; both
+variants get the same `COMMON` overrides: few rendered masks, 2 mm mesh voxels). It
 writes per object the F-score and the mean rotation error against the budget, a PNG plot of
 both, and the ratio of the times the two variants need to reach a mean F-score of 0.9 (the
 smallest budget at which they do; "not reached" when neither budget sufficed).
@@ -22,6 +23,9 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 VARIANTS = {"default": [], "paper": ["-c", "configs/variants/paper.yaml"]}
+# the same for both variants: the bench scores geometry and poses, so the rendered masks and
+# previews are kept few, and meshes use 2 mm voxels (the paper's MLP is slow to query)
+COMMON = ["-s", "reconstruct.mask_frame_stride=50", "-s", "reconstruct.preview_frames=1", "-s", "mesh.voxel_m=0.002"]
 
 
 def poke_cmd() -> list[str]:
@@ -30,7 +34,7 @@ def poke_cmd() -> list[str]:
 
 
 def run_budget(store: Path, variant: str, budget: float) -> dict:
-    args = [*VARIANTS[variant], "-s", f"reconstruct.schedule.max_train_s={budget}"]
+    args = [*VARIANTS[variant], *COMMON, "-s", f"reconstruct.schedule.max_train_s={budget}"]
     t0 = time.monotonic()
     proc = subprocess.run([*poke_cmd(), "run", "evaluate", "--store", str(store), *args], cwd=REPO,
                           capture_output=True, text=True)
