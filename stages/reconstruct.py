@@ -83,7 +83,7 @@ class Schedule:
     freeze_poses_last: float = 0.1  # share of the joint iterations at the end with poses fixed
     lr_grid: float = 0.02  # grid features
     lr_network: float = 0.002  # MLP weights and beta
-    lr_poses: float = 0.005  # each frame's twist sees few steps on a CPU budget: higher than the paper's 1e-3
+    lr_poses: float = 0.001  # the paper's (5e-3 was tried: unstable, up to 24 cm off)
     lr_decay: float = 0.1  # each phase's learning rates decay exponentially to this share
     # > 0: a wall-clock budget for the whole training, shared among the phases in proportion
     # to their iterations (bench/recon_speed.py); the result then depends on the machine
