@@ -24,7 +24,7 @@ test-fast: setup
 # The main job on the embedded default config. Until the `evaluate` stage exists it runs
 # whatever DAG there is, and says so.
 reconstruct: setup
-	$(POKE) run evaluate $(ARGS) && cat "$$($(POKE) show evaluate --path $(ARGS))"/tables/reconstruction.md
+	$(POKE) run evaluate $(ARGS) && cat "$$($(POKE) show evaluate --path)"/tables/reconstruction.md
 
 status: setup
 	$(POKE) status $(ARGS)

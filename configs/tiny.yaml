@@ -31,6 +31,7 @@ reconstruct:
     object_iterations: 80
     joint_iterations: 160
   mask_samples: 32
+  mask_frame_stride: 1
   preview_frames: 2
 mesh:
   voxel_m: 0.002
