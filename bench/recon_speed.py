@@ -25,7 +25,7 @@ REPO = Path(__file__).resolve().parents[1]
 VARIANTS = {"default": [], "paper": ["-c", "configs/variants/paper.yaml"]}
 # the same for both variants: the bench scores geometry and poses, so the rendered masks and
 # previews are kept few, and meshes use 2 mm voxels (the paper's MLP is slow to query)
-COMMON = ["-s", "reconstruct.mask_frame_stride=120", "-s", "reconstruct.preview_frames=1", "-s", "mesh.voxel_m=0.002",
+COMMON = ["-s", "reconstruct.mask_frame_stride=120", "-s", "reconstruct.preview_frames=0", "-s", "mesh.voxel_m=0.002",
           "-s", "mesh.colour_views=4"]
 
 

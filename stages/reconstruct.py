@@ -108,7 +108,7 @@ class ReconstructParams:
     box_margin_m: float = 0.02  # around the object's points, in its frame
     mask_frame_stride: int = 3  # render masks for every n-th kept frame (the IoU is over those)
     mask_samples: int = 48
-    preview_frames: int = 3
+    preview_frames: int = 3  # 0 = none
 
 
 def run(ctx) -> None:

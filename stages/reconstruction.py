@@ -434,7 +434,9 @@ def write_previews(scene, data: TrainingData, p, device, out: Path, step: int = 
     vv, uu = np.mgrid[0:h:step, 0:w:step]
     shape = vv.shape
     vv, uu = vv.reshape(-1), uu.reshape(-1)
-    picks = np.linspace(0, len(data.kept) - 1, max(1, p.preview_frames)).round().astype(int)
+    if p.preview_frames <= 0:
+        return
+    picks = np.linspace(0, len(data.kept) - 1, p.preview_frames).round().astype(int)
     cmap = colormaps["turbo"]
     scene.update_occupancy()
     for i in sorted(set(picks.tolist())):
