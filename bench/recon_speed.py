@@ -42,7 +42,10 @@ def run_budget(store: Path, variant: str, budget: float) -> dict:
     wall = time.monotonic() - t0
     if proc.returncode != 0:
         return {"variant": variant, "budget_s": budget, "error": (proc.stderr.strip().splitlines() or ["failed"])[-1]}
-    show = lambda stage: json.loads(subprocess.run([*poke_cmd(), "show", stage, "--json", "--store", str(store), *args],
+    # `poke show` takes no config: find this run's versions in its output
+    versions = {l.split()[0]: l.split()[1] for l in proc.stdout.splitlines() if len(l.split()) >= 3}
+    show = lambda stage: json.loads(subprocess.run([*poke_cmd(), "show", f"{stage}@{versions[stage]}", "--json",
+                                                    "--store", str(store)],
                                                    cwd=REPO, capture_output=True, text=True, check=True).stdout)
     ev, rc = show("evaluate"), show("reconstruct")
     objects = {name: {"fscore": r.get("fscore"), "rot_mean_deg": r["rot_mean_deg"], "chamfer": r.get("chamfer")}
