@@ -1,8 +1,9 @@
 """The scene of the reconstruction: background field, object VolSDFs and per-frame object poses.
 
-Object k's pose in frame f is T_world_object = T_init(f) exp(xi_f) with the twist xi_f (the
+Object k's pose in frame f is T_world_object = T_init(f) exp(xi) with the twist xi (the
 correction, in the object frame) a parameter; frame 0's twist is held at zero, so the first
-frame defines the object frame. A world point x is seen by object k at
+frame defines the object frame. Frames may share a twist (``twist_index``): a frame in which
+the object does not move uses the twist of the frame before it. A world point x is seen by object k at
 x_o = T_world_object^-1 x (the paper's x_o = (xi_t^k)^-1 x).
 """
 
@@ -17,23 +18,33 @@ from stages.volume_rendering import composite, ray_box_intersection, stratified_
 
 
 class DecomposedScene(nn.Module):
-    def __init__(self, background: BackgroundField, objects: list[ObjectSDF], T_init: torch.Tensor):
-        """``T_init``: (K, F, 4, 4) initial T_world_object of K objects in F frames."""
+    def __init__(self, background: BackgroundField, objects: list[ObjectSDF], T_init: torch.Tensor,
+                 twist_index: torch.Tensor | None = None):
+        """``T_init``: (K, F, 4, 4) initial T_world_object of K objects in F frames;
+        ``twist_index``: (K, F) which frame's twist each frame uses (default: its own)."""
         super().__init__()
+        K, F = T_init.shape[:2]
         self.background = background
         self.objects = nn.ModuleList(objects)
         self.register_buffer("T_init", T_init.float())
-        self.pose_twists = nn.Parameter(torch.zeros(T_init.shape[0], T_init.shape[1], 6))
-        self.register_buffer("pose_free", torch.ones(T_init.shape[1], 1))
+        self.pose_twists = nn.Parameter(torch.zeros(K, F, 6))
+        self.register_buffer("pose_free", torch.ones(F, 1))
         self.pose_free[0] = 0.0
+        if twist_index is None:
+            twist_index = torch.arange(F).expand(K, F)
+        self.register_buffer("twist_index", twist_index.long().clone())
+
+    def frame_twists(self) -> torch.Tensor:
+        """(K, F, 6) the twist each frame uses."""
+        xi = self.pose_twists * self.pose_free
+        return torch.gather(xi, 1, self.twist_index[..., None].expand(-1, -1, 6))
 
     def field_parameters(self):
         return [p for n, p in self.named_parameters() if n != "pose_twists"]
 
     def object_poses(self, frames: torch.Tensor | None = None) -> torch.Tensor:
         """(K, R, 4, 4) T_world_object at ``frames`` (R,) (all frames when None)."""
-        xi = self.pose_twists * self.pose_free
-        T = self.T_init @ se3_exp(xi)
+        T = self.T_init @ se3_exp(self.frame_twists())
         return T if frames is None else T[:, frames]
 
     @torch.no_grad()

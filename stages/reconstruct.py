@@ -97,6 +97,7 @@ class ReconstructParams:
     threads: int = 0  # torch CPU threads, 0 = torch's default
     rays_per_batch: int = 1024
     frames_per_batch: int = 32  # a batch's rays come from this many frames (0 = any frame)
+    share_static_poses: bool = True  # a frame where an object has no mask reuses the previous frame's pose twist
     sampling: str = "foreground"  # joint phase: "foreground" (the paper's) or "uniform"
     object_fraction: float = 0.5
     eikonal_points: int = 1024  # per object per iteration, half at ray samples, half uniform in the box
@@ -138,7 +139,8 @@ def run(ctx) -> None:
     boxes = {k: R.object_box(data, k, T_init[i], p.box_margin_m) for i, k in enumerate(object_ids)}
     bg_box = R.background_box(data)
     ctx.log.info("background box %s; object boxes %s", bg_box, boxes)
-    scene = R.build_scene(p, bg_box, [boxes[k] for k in object_ids], torch.as_tensor(T_init)).to(device)
+    twists = R.static_twist_index(data.labels, object_ids) if p.share_static_poses else None
+    scene = R.build_scene(p, bg_box, [boxes[k] for k in object_ids], torch.as_tensor(T_init), twists).to(device)
     t0 = time.monotonic()
     history = R.train(scene, data, p, device, ctx.progress, ctx.log)
     train_s = time.monotonic() - t0

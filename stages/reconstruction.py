@@ -147,10 +147,54 @@ def _world_points_zmax(data: TrainingData) -> np.ndarray:
     return data.origin.numpy()[None] + data.dirs.numpy()[v, u] * z[v, u, None]
 
 
-def build_scene(p, bg_box, object_boxes, T_init: torch.Tensor) -> DecomposedScene:
+def build_scene(p, bg_box, object_boxes, T_init: torch.Tensor, twist_index: torch.Tensor | None = None) -> DecomposedScene:
     background = BackgroundField(bg_box[0], bg_box[1], p.background_field)
     objects = [ObjectSDF(lo, hi, p.object_field) for lo, hi in object_boxes]
-    return DecomposedScene(background, objects, T_init)
+    return DecomposedScene(background, objects, T_init, twist_index)
+
+
+def static_twist_index(labels: torch.Tensor, object_ids: list[int]) -> torch.Tensor:
+    """(K, F): for each object, the frame whose pose twist each kept frame uses. A frame where
+    the object has no mask (it is not being poked, so it does not move) uses the previous
+    frame's; frames before its first mask use frame 0's (fixed)."""
+    has = torch.stack([(labels == k + 1).flatten(1).any(1) for k in object_ids])  # (K, F)
+    F_ = labels.shape[0]
+    out = torch.zeros(len(object_ids), F_, dtype=torch.long)
+    for k in range(len(object_ids)):
+        cur = 0
+        for f in range(F_):
+            if has[k, f] and f > 0:
+                cur = f
+            out[k, f] = cur
+    return out
+
+
+class RowwiseAdam:
+    """Adam on the pose twists (K, F, 6) that updates only the rows a batch touched (a frame
+    that no ray saw keeps its moments and its value: no stale-momentum drift)."""
+
+    def __init__(self, param: torch.Tensor, lr: float, betas=(0.9, 0.99), eps: float = 1e-12):
+        self.param, self.lr, self.betas, self.eps = param, lr, betas, eps
+        self.m = torch.zeros_like(param)
+        self.v = torch.zeros_like(param)
+        self.t = torch.zeros(param.shape[:2], device=param.device)
+
+    @torch.no_grad()
+    def step(self, lr: float) -> None:
+        g = self.param.grad
+        if g is None:
+            return
+        rows = g.abs().sum(-1) > 0
+        if not rows.any():
+            return
+        b1, b2 = self.betas
+        self.t[rows] += 1
+        self.m[rows] = b1 * self.m[rows] + (1 - b1) * g[rows]
+        self.v[rows] = b2 * self.v[rows] + (1 - b2) * g[rows] ** 2
+        t = self.t[rows][:, None]
+        mhat = self.m[rows] / (1 - b1 ** t)
+        vhat = self.v[rows] / (1 - b2 ** t)
+        self.param[rows] -= lr * mhat / (vhat.sqrt() + self.eps)
 
 
 def _param_groups(modules, sched):
@@ -205,7 +249,7 @@ def training_losses(scene: DecomposedScene, out: dict, batch: dict, p, phase: st
     losses["eikonal"] = eik
     losses["sparsity"] = sparsity
     if phase == "joint" and scene.pose_twists.requires_grad and scene.pose_twists.shape[1] > 1:
-        xi = scene.pose_twists * scene.pose_free
+        xi = scene.frame_twists()
         losses["pose_smoothness"] = (xi[:, 1:] - xi[:, :-1]).abs().sum(-1).mean()
     else:
         losses["pose_smoothness"] = out["rgb"].new_zeros(())
@@ -245,9 +289,8 @@ def train(scene: DecomposedScene, data: TrainingData, p, device, progress, log) 
         groups = _param_groups(trainable, sched)
         poses_on = phase == "joint"
         scene.pose_twists.requires_grad_(poses_on)
-        if poses_on:
-            groups.append({"params": [scene.pose_twists], "lr": sched.lr_poses, "base_lr": sched.lr_poses})
         opt = torch.optim.Adam(groups, betas=(0.9, 0.99), eps=1e-15 if device.type == "cuda" else 1e-12)
+        pose_opt = RowwiseAdam(scene.pose_twists, sched.lr_poses) if poses_on else None
         share = sched.max_train_s * n_iter / total if sched.max_train_s > 0 else math.inf
         start = time.monotonic()
         bar = progress(range(n_iter), desc=f"reconstruct: {phase}", unit="it")
@@ -270,9 +313,10 @@ def train(scene: DecomposedScene, data: TrainingData, p, device, progress, log) 
             losses = training_losses(scene, out, batch, p, phase, gen)
             opt.zero_grad(set_to_none=True)
             losses["total"].backward()
-            if scene.pose_twists.grad is not None:
-                scene.pose_twists.grad[:, 0] = 0
             opt.step()
+            if pose_opt is not None and scene.pose_twists.requires_grad:
+                pose_opt.step(sched.lr_poses * decay)
+                scene.pose_twists.grad = None
             for k in history:
                 history[k].append(phase if k == "phase" else float(losses[k].detach()))
             if it % 50 == 0 and hasattr(bar, "set_postfix"):

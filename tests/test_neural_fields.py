@@ -141,7 +141,7 @@ def test_object_field_starts_as_a_sphere_and_objects_move_with_their_poses():
     assert float(d[0]) == pytest.approx(-0.025, abs=1e-4)  # radius: half of the half-side
     assert float(d[1]) == pytest.approx(0.025, abs=1e-4)
     g = obj.sdf_gradient(torch.tensor([[0.02, 0.0, 0.0]]), 1e-3)
-    assert float(g.norm()) == pytest.approx(1.0, abs=1e-2)
+    assert float(g.detach().norm()) == pytest.approx(1.0, abs=1e-2)
     bg = BackgroundField([-1.0] * 3, [1.0] * 3, BackgroundFieldParams())
     # one frame: the object pushed 0.3 m along x; a ray along x through it sees its surface there
     T = torch.eye(4).repeat(1, 2, 1, 1)
@@ -170,3 +170,31 @@ def test_ray_sampler_draws_a_batch_from_a_few_frames():
         assert len(set(f.tolist())) <= 4, mode
         if mode == "objects":
             assert (labels[f, v, u] == 1).all()
+
+
+def test_frames_where_an_object_has_no_mask_share_the_previous_frames_pose():
+    from stages.reconstruction import RowwiseAdam, static_twist_index
+
+    labels = torch.zeros(6, 4, 4, dtype=torch.uint8)
+    labels[2, 0, 0] = 1  # object 0 moves in frames 2 and 3
+    labels[3, 0, 0] = 1
+    labels[4, 1, 1] = 2  # object 1 in frame 4
+    idx = static_twist_index(labels, [0, 1])
+    assert idx.tolist() == [[0, 0, 2, 3, 3, 3], [0, 0, 0, 0, 4, 4]]
+    T = torch.eye(4).repeat(2, 6, 1, 1)
+    bg = BackgroundField([-1.0] * 3, [1.0] * 3, BackgroundFieldParams())
+    objs = [ObjectSDF([-0.05] * 3, [0.05] * 3, ObjectFieldParams()) for _ in range(2)]
+    scene = DecomposedScene(bg, objs, T, idx)
+    with torch.no_grad():
+        scene.pose_twists[0, 3, 0] = 0.01
+        scene.pose_twists[0, 0, 0] = 0.5  # frame 0 is fixed whatever its parameter says
+    x = scene.object_poses()[0, :, 0, 3]
+    assert x.tolist() == pytest.approx([0, 0, 0, 0.01, 0.01, 0.01])
+    # the row-wise Adam moves only the rows that had a gradient
+    scene.pose_twists.grad = torch.zeros_like(scene.pose_twists)
+    scene.pose_twists.grad[0, 2, 1] = 1.0
+    before = scene.pose_twists.detach().clone()
+    RowwiseAdam(scene.pose_twists, 1e-3).step(1e-3)
+    moved = (scene.pose_twists.detach() != before).any(-1)
+    assert moved.nonzero().tolist() == [[0, 2]]
+    assert float(before[0, 2, 1] - scene.pose_twists[0, 2, 1]) == pytest.approx(1e-3, rel=1e-3)
