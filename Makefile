@@ -6,7 +6,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 POKE   := $(BIN)/poke
 
-.PHONY: setup test test-fast reconstruct status bench bench-discovery bench-recon clean-venv
+.PHONY: setup test test-fast reconstruct status bench bench-discovery bench-recon ablation clean-venv
 
 setup: $(STAMP)
 
@@ -37,6 +37,9 @@ bench-discovery: setup
 
 bench-recon: setup
 	$(BIN)/python bench/recon_speed.py $(ARGS)
+
+ablation: setup
+	@$(BIN)/python bench/ablation.py $(ARGS)
 
 clean-venv:
 	rm -rf $(VENV)

@@ -8,6 +8,8 @@ to the ground-truth object their initial masks overlap most. Per object:
   and max over the kept frames), Chamfer distance, F-score at 1 cm and normal consistency of
   the mesh against the true model (both put in the world at the first frame with their own
   poses, no alignment fitted), and the IoU of the rendered masks over all rendered frames;
+- the MaskFusion-like baseline (``baseline_tsdf``, the "MF" rows): its pose tracks and
+  TSDF mesh scored the same way; its masks are the initial masks it was given;
 - discovery: movable objects found, immovable proposals pruned.
 ``tables/init.md`` and ``tables/reconstruction.md`` (+ ``.csv``) print them like the paper's
 Tables I and II.
@@ -74,6 +76,7 @@ def run(ctx) -> None:
     kept = json.loads(ctx.inputs["frames"].read_text())["kept"]
     init = read_pose_tracks(ctx.inputs["poses"])
     refined = read_pose_tracks(ctx.inputs["recon_poses"])
+    mf_poses = read_pose_tracks(ctx.inputs["mf_poses"])
     label_of_name = {o["name"]: o["label"] for o in gt["objects"]}
     model_of_name = {o["name"]: o["model"] for o in gt["objects"]}
     seg = {t: iio.imread(gt_dir / "segmentation" / f"{t:06d}.png") for t in kept}
@@ -81,23 +84,29 @@ def run(ctx) -> None:
     rendered_dir = ctx.inputs["recon_masks"]
     rendered = {t: iio.imread(rendered_dir / f"{t:06d}.png") for t in kept if (rendered_dir / f"{t:06d}.png").exists()}
     names = match_objects(ours, seg, label_of_name, sorted(init), p.min_match_overlap, ctx.log)
-    init_results, results = {}, {}
+    init_results, results, mf_results = {}, {}, {}
     t0 = kept[0]
+
+    def geometry(mesh_path, track, name):
+        if not mesh_path.exists():
+            return {"chamfer": None, "fscore": None, "normal_consistency": None}
+        est = trimesh.load(mesh_path, force="mesh", process=False)
+        est.apply_transform(track[t0])
+        true = trimesh.load(gt_dir / model_of_name[name], force="mesh", process=False)
+        true.apply_transform(np.array(gt_poses[t0]["T_world_object"][name]))
+        return {k2: round(v, 4) for k2, v in mesh_metrics(est, true, seed=p.mesh_seed).items()}
+
     for obj, name in names.items():
         k, lab = obj + 1, label_of_name[name]
         frames = [t for t in kept if (ours[t] == k).any()]
         init_results[name] = {"proposal": obj, "mask_iou": round(accumulated_iou((ours[t] == k, seg[t] == lab) for t in frames), 4),
                               "mask_frames": len(frames), **pose_errors(init[obj], gt_poses, name, kept)}
-        r = {"proposal": obj, **pose_errors(refined[obj], gt_poses, name, kept)}
-        mesh_path = ctx.inputs["meshes"] / f"object_{obj}.ply"
-        if mesh_path.exists():
-            est = trimesh.load(mesh_path, force="mesh", process=False)
-            est.apply_transform(refined[obj][t0])
-            true = trimesh.load(gt_dir / model_of_name[name], force="mesh", process=False)
-            true.apply_transform(np.array(gt_poses[t0]["T_world_object"][name]))
-            r.update({k2: round(v, 4) for k2, v in mesh_metrics(est, true, seed=p.mesh_seed).items()})
-        else:
-            r.update({"chamfer": None, "fscore": None, "normal_consistency": None})
+        r = {"proposal": obj, **pose_errors(refined[obj], gt_poses, name, kept),
+             **geometry(ctx.inputs["meshes"] / f"object_{obj}.ply", refined[obj], name)}
+        if obj in mf_poses:
+            mf_results[name] = {"proposal": obj, **pose_errors(mf_poses[obj], gt_poses, name, kept),
+                                **geometry(ctx.inputs["mf_meshes"] / f"object_{obj}.ply", mf_poses[obj], name),
+                                "mask_iou": init_results[name]["mask_iou"]}
         r["mask_iou"] = round(accumulated_iou((rendered[t] == k, seg[t] == lab) for t in rendered), 4)
         r["mask_frames"] = len(rendered)
         results[name] = r
@@ -110,8 +119,9 @@ def run(ctx) -> None:
                  "immovable": len(immovable)}
     tables = ctx.outputs["tables"]
     tables.mkdir()
-    write_tables(tables, init_results, results, discovery)
+    write_tables(tables, init_results, results, discovery, mf_results)
     ctx.metrics["init"] = {"objects": init_results}
+    ctx.metrics["mf"] = {"objects": mf_results}
     ctx.metrics["objects"] = results
     ctx.metrics["discovery"] = discovery
     print((tables / "reconstruction.md").read_text())
@@ -121,7 +131,8 @@ def _f(v, fmt):
     return "—" if v is None else format(v, fmt)
 
 
-def write_tables(tables, init_results: dict, results: dict, discovery: dict) -> None:
+def write_tables(tables, init_results: dict, results: dict, discovery: dict, mf_results: dict | None = None) -> None:
+    mf_results = mf_results or {}
     rows = ["| object | mask IoU | rotation mean / max (deg) | translation mean / max (cm) |", "|---|---|---|---|"]
     for name, r in init_results.items():
         rows.append(f"| {name} | {r['mask_iou']:.3f} | {r['rot_mean_deg']:.2f} / {r['rot_max_deg']:.2f} | "
@@ -133,17 +144,21 @@ def write_tables(tables, init_results: dict, results: dict, discovery: dict) -> 
     csv = ["object,method,rot_mean_deg,rot_max_deg,trans_mean_cm,trans_max_cm,chamfer,fscore,normal_consistency,mask_iou"]
     for name, r in results.items():
         i = init_results[name]
-        for method, x in (("init", i), ("ours", r)):
+        rows_of = [("init", i)] + ([("MF", mf_results[name])] if name in mf_results else []) + [("ours", r)]
+        for method, x in rows_of:
             lines.append(f"| {name} | {method} | {x['rot_mean_deg']:.2f} / {x['rot_max_deg']:.2f} | "
                          f"{x['trans_mean_cm']:.2f} / {x['trans_max_cm']:.2f} |")
         csv.append(f"{name},init,{i['rot_mean_deg']},{i['rot_max_deg']},{i['trans_mean_cm']},{i['trans_max_cm']},,,,{i['mask_iou']}")
-        csv.append(f"{name},ours,{r['rot_mean_deg']},{r['rot_max_deg']},{r['trans_mean_cm']},{r['trans_max_cm']},"
-                   f"{r.get('chamfer')},{r.get('fscore')},{r.get('normal_consistency')},{r['mask_iou']}")
-    lines += ["", "Table II: geometry and segmentation (C.D. x1000 m², F-score at 1 cm, N.C.; mask IoU: init = flow masks, ours = rendered)", "",
-              "| object | C.D. | F-score | N.C. | mask IoU init | mask IoU ours |", "|---|---|---|---|---|---|"]
+        for method, x in rows_of[1:]:
+            csv.append(f"{name},{method},{x['rot_mean_deg']},{x['rot_max_deg']},{x['trans_mean_cm']},{x['trans_max_cm']},"
+                       f"{x.get('chamfer')},{x.get('fscore')},{x.get('normal_consistency')},{x['mask_iou']}")
+    lines += ["", "Table II: geometry and segmentation (C.D. x1000 m², F-score at 1 cm, N.C.; mask IoU: MF = the initial "
+                  "flow masks it was given, ours = rendered)", "",
+              "| object | method | C.D. | F-score | N.C. | mask IoU |", "|---|---|---|---|---|---|"]
     for name, r in results.items():
-        lines.append(f"| {name} | {_f(r.get('chamfer'), '.4f')} | {_f(r.get('fscore'), '.3f')} | "
-                     f"{_f(r.get('normal_consistency'), '.3f')} | {init_results[name]['mask_iou']:.3f} | {r['mask_iou']:.3f} |")
+        for method, x in ([("MF", mf_results[name])] if name in mf_results else []) + [("ours", r)]:
+            lines.append(f"| {name} | {method} | {_f(x.get('chamfer'), '.4f')} | {_f(x.get('fscore'), '.3f')} | "
+                         f"{_f(x.get('normal_consistency'), '.3f')} | {x['mask_iou']:.3f} |")
     d = discovery
     lines += ["", f"Discovery: movable objects found {d['movable_found']}/{d['movable']}, "
                   f"immovable proposals pruned {d['immovable_pruned']}/{d['immovable']}"]
@@ -155,7 +170,8 @@ STAGE = Stage(
     name="evaluate",
     run=run,
     inputs={"gt": "poke.gt", "masks": "masks.masks", "poses": "pose_init.poses", "frames": "frames.frames",
-            "recon_poses": "reconstruct.poses", "recon_masks": "reconstruct.masks", "meshes": "mesh.meshes"},
+            "recon_poses": "reconstruct.poses", "recon_masks": "reconstruct.masks", "meshes": "mesh.meshes",
+            "mf_poses": "baseline_tsdf.poses", "mf_meshes": "baseline_tsdf.meshes"},
     params={"evaluate": EvaluateParams},
     outputs={"tables": "tables"},
     description="metrics against the simulator's ground truth: init and reconstruction, shaped like the paper's tables",

@@ -1,0 +1,101 @@
+"""The ablation table of the paper's Table III, from artifact versions (`make ablation`).
+
+    .venv/bin/python bench/ablation.py [--store artifacts] [--object cat] [ARGS for poke run ...]
+
+For each variant in configs/ablations/ (full, no_sparsity, no_fg_sampling, no_stagewise) it
+runs `poke run evaluate -c configs/ablations/<variant>.yaml` (every shared upstream version is
+reused: only `reconstruct` and what follows it run per variant), tags the variant's
+`reconstruct`, `mesh` and `evaluate` versions with its name, and writes through
+`poke compare reconstruct@full reconstruct@no_sparsity ... --metrics-of evaluate`:
+- `bench/out/ablation.md` / `.csv`: one row per variant, rotation and translation mean / max
+  and Chamfer and F-score per object, with deltas against `full`;
+- `bench/out/ablation_<object>.png`: the four meshes of one object side by side (Fig. 7).
+A second run finds everything cached and only prints the table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+VARIANTS = ["full", "no_sparsity", "no_fg_sampling", "no_stagewise"]
+METRICS = ["objects.*.rot_mean_deg", "objects.*.rot_max_deg", "objects.*.trans_mean_cm", "objects.*.trans_max_cm",
+           "objects.*.chamfer", "objects.*.fscore"]
+
+
+def poke(*args: str, capture: bool = True) -> str:
+    exe = Path(sys.executable).parent / "poke"
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "pipeline.cli"]
+    proc = subprocess.run([*cmd, *args], cwd=REPO, capture_output=capture, text=True)
+    if proc.returncode != 0:
+        raise SystemExit(f"poke {' '.join(args)} failed:\n{proc.stdout or ''}{proc.stderr or ''}")
+    return proc.stdout or ""
+
+
+def run_variant(store: Path, variant: str, extra: list[str]) -> dict[str, str]:
+    """Bring the variant up to date; its stage -> version (from the run's own report)."""
+    out = poke("run", "evaluate", "-c", f"configs/ablations/{variant}.yaml", "--store", str(store), *extra)
+    versions = {l.split()[0]: l.split()[1] for l in out.splitlines() if len(l.split()) >= 3 and l.startswith("  ")}
+    for stage in ("reconstruct", "mesh", "evaluate"):
+        poke("tag", f"{stage}@{versions[stage]}", variant, "--store", str(store))
+    return versions
+
+
+def mesh_figure(store: Path, versions: dict[str, dict[str, str]], name: str, path: Path) -> None:
+    """The variants' meshes of the object called ``name`` side by side, each in its first-frame pose."""
+    import json
+
+    import numpy as np
+    import trimesh
+    from PIL import Image, ImageDraw
+
+    from stages.mesh_extraction import render_turntable
+
+    tiles = []
+    for variant, v in versions.items():
+        ev = json.loads(poke("show", f"evaluate@{v['evaluate']}", "--json", "--store", str(store)))
+        obj = ev["metrics"]["objects"][name]["proposal"]
+        mesh_dir = Path(json.loads(poke("show", f"mesh@{v['mesh']}", "--json", "--store", str(store)))["path"]) / "meshes"
+        tile = path.with_name(f".{path.stem}_{variant}.png")
+        mesh_path = mesh_dir / f"object_{obj}.ply"
+        if mesh_path.exists():
+            render_turntable(trimesh.load(mesh_path, force="mesh"), tile, views=1, size=320)
+            img = Image.open(tile).convert("RGB")
+        else:
+            img = Image.new("RGB", (320, 320), "white")
+        ImageDraw.Draw(img).text((8, 8), variant, fill=(0, 0, 0))
+        tiles.append(np.asarray(img))
+        tile.unlink(missing_ok=True)
+    Image.fromarray(np.concatenate(tiles, axis=1)).save(path)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--store", type=Path, default=REPO / "artifacts")
+    ap.add_argument("--object", default="cat", help="the object shown in the mesh figure")
+    ap.add_argument("--out", type=Path, default=REPO / "bench" / "out")
+    args, extra = ap.parse_known_args()
+    args.out.mkdir(parents=True, exist_ok=True)
+    versions = {v: run_variant(args.store, v, extra) for v in VARIANTS}
+    specs = [f"reconstruct@{v}" for v in VARIANTS]
+    metric_args = [x for m in METRICS for x in ("--metric", m)]
+    table = poke("compare", *specs, "--metrics-of", "evaluate", *metric_args, "--md", "-o", str(args.out / "ablation.md"),
+                 "--store", str(args.store))
+    poke("compare", *specs, "--metrics-of", "evaluate", *metric_args, "--csv", "-o", str(args.out / "ablation.csv"),
+         "--store", str(args.store))
+    figure = args.out / f"ablation_{args.object}.png"
+    stamp = args.out / f".ablation_{args.object}.versions"
+    key = repr(sorted((k, v["mesh"], v["evaluate"]) for k, v in versions.items()))
+    if not figure.exists() or not stamp.exists() or stamp.read_text() != key:
+        mesh_figure(args.store, versions, args.object, figure)
+        stamp.write_text(key)
+    print(table)
+    print(f"mesh figure: {figure}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
