@@ -24,6 +24,9 @@ class BaselineTSDFParams:
     track_against_model: bool = True  # refine each frame's pose by ICP against the fused model
     icp_max_distance_m: float = 0.01
     icp_voxel_m: float = 0.004
+    # an ICP step larger than this is a tracking failure (symmetric or flat views): rejected
+    max_step_rot_deg: float = 5.0
+    max_step_trans_m: float = 0.02
     min_mask_px: int = 50
     min_component_fraction: float = 0.1
 
@@ -57,7 +60,9 @@ def fuse_object(frames, K, width, height, T_world_cam, poses, p: BaselineTSDFPar
                 reg = o3d.pipelines.registration.registration_icp(
                     src, model, p.icp_max_distance_m, np.eye(4),
                     o3d.pipelines.registration.TransformationEstimationPointToPoint())
-                if reg.fitness > 0.3:
+                step = reg.transformation
+                angle = np.degrees(np.arccos(np.clip((np.trace(step[:3, :3]) - 1) / 2, -1, 1)))
+                if reg.fitness > 0.3 and angle <= p.max_step_rot_deg and np.linalg.norm(step[:3, 3]) <= p.max_step_trans_m:
                     # src points (object frame at T_wo) map onto the model by reg: the object
                     # frame really is at T_wo @ inv(reg)
                     correction = correction @ np.linalg.inv(reg.transformation)
