@@ -38,10 +38,7 @@ def poke(*args: str, capture: bool = True) -> str:
 def run_variant(store: Path, variant: str, extra: list[str]) -> dict[str, str]:
     """Bring the variant up to date; its stage -> version (from the run's own report)."""
     out = poke("run", "evaluate", "-c", f"configs/ablations/{variant}.yaml", "--store", str(store), *extra)
-    versions = {l.split()[0]: l.split()[1] for l in out.splitlines() if len(l.split()) >= 3 and l.startswith("  ")}
-    for stage in ("reconstruct", "mesh", "evaluate"):
-        poke("tag", f"{stage}@{versions[stage]}", variant, "--store", str(store))
-    return versions
+    return {l.split()[0]: l.split()[1] for l in out.splitlines() if len(l.split()) >= 3 and l.startswith("  ")}
 
 
 def mesh_figure(store: Path, versions: dict[str, dict[str, str]], name: str, path: Path) -> None:
@@ -80,16 +77,21 @@ def main() -> int:
     args, extra = ap.parse_known_args()
     args.out.mkdir(parents=True, exist_ok=True)
     versions = {v: run_variant(args.store, v, extra) for v in VARIANTS}
-    specs = [f"reconstruct@{v}" for v in VARIANTS]
-    metric_args = [x for m in METRICS for x in ("--metric", m)]
-    table = poke("compare", *specs, "--metrics-of", "evaluate", *metric_args, "--md", "-o", str(args.out / "ablation.md"),
-                 "--store", str(args.store))
-    poke("compare", *specs, "--metrics-of", "evaluate", *metric_args, "--csv", "-o", str(args.out / "ablation.csv"),
-         "--store", str(args.store))
-    figure = args.out / f"ablation_{args.object}.png"
+    table_md, figure = args.out / "ablation.md", args.out / f"ablation_{args.object}.png"
     stamp = args.out / f".ablation_{args.object}.versions"
-    key = repr(sorted((k, v["mesh"], v["evaluate"]) for k, v in versions.items()))
-    if not figure.exists() or not stamp.exists() or stamp.read_text() != key:
+    key = repr(sorted((k, v["reconstruct"], v["mesh"], v["evaluate"]) for k, v in versions.items()))
+    if table_md.exists() and figure.exists() and stamp.exists() and stamp.read_text() == key:
+        table = table_md.read_text()  # nothing changed since the last time: the same table
+    else:
+        for variant, v in versions.items():
+            for stage in ("reconstruct", "mesh", "evaluate"):
+                poke("tag", f"{stage}@{v[stage]}", variant, "--store", str(args.store))
+        specs = [f"reconstruct@{v}" for v in VARIANTS]
+        metric_args = [x for m in METRICS for x in ("--metric", m)]
+        table = poke("compare", *specs, "--metrics-of", "evaluate", *metric_args, "--md", "-o", str(table_md),
+                     "--store", str(args.store))
+        poke("compare", *specs, "--metrics-of", "evaluate", *metric_args, "--csv", "-o", str(args.out / "ablation.csv"),
+             "--store", str(args.store))
         mesh_figure(args.store, versions, args.object, figure)
         stamp.write_text(key)
     print(table)

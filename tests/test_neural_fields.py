@@ -197,4 +197,4 @@ def test_frames_where_an_object_has_no_mask_share_the_previous_frames_pose():
     RowwiseAdam(scene.pose_twists, 1e-3).step(1e-3)
     moved = (scene.pose_twists.detach() != before).any(-1)
     assert moved.nonzero().tolist() == [[0, 2]]
-    assert float(before[0, 2, 1] - scene.pose_twists[0, 2, 1]) == pytest.approx(1e-3, rel=1e-3)
+    assert float(before[0, 2, 1] - scene.pose_twists.detach()[0, 2, 1]) == pytest.approx(1e-3, rel=1e-3)
