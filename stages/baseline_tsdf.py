@@ -29,6 +29,9 @@ class BaselineTSDFParams:
     max_step_trans_m: float = 0.02
     min_mask_px: int = 50
     min_component_fraction: float = 0.1
+    # stray mask pixels (table, pusher, a neighbour) fuse into pieces away from the object;
+    # keep only the largest connected piece, as a segmenting tracker would
+    keep_largest_component: bool = True
 
 
 def fuse_object(frames, K, width, height, T_world_cam, poses, p: BaselineTSDFParams, log=None):
@@ -122,6 +125,10 @@ def run(ctx) -> None:
         mesh = trimesh.Trimesh(np.asarray(mesh_o3d.vertices), np.asarray(mesh_o3d.triangles),
                                vertex_colors=colours, process=False)
         mesh = remove_small_components(mesh, p.min_component_fraction)
+        if p.keep_largest_component:
+            parts = mesh.split(only_watertight=False)
+            if len(parts) > 1:
+                mesh = max(parts, key=lambda m: len(m.faces))
         save_mesh(mesh, out_meshes / f"object_{obj}.ply", out_meshes / f"object_{obj}.glb")
         render_turntable(mesh, out_meshes / f"object_{obj}_turntable.png")
         stats[str(obj)] = {"frames_fused": fused, "faces": int(len(mesh.faces))}
