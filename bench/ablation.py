@@ -16,6 +16,7 @@ A second run finds everything cached and only prints the table.
 from __future__ import annotations
 
 import argparse
+from concurrent.futures import ThreadPoolExecutor
 import subprocess
 import sys
 from pathlib import Path
@@ -76,9 +77,13 @@ def main() -> int:
     ap.add_argument("--out", type=Path, default=REPO / "bench" / "out")
     args, extra = ap.parse_known_args()
     args.out.mkdir(parents=True, exist_ok=True)
-    versions = {v: run_variant(args.store, v, extra) for v in VARIANTS}
-    table_md, figure = args.out / "ablation.md", args.out / f"ablation_{args.object}.png"
     stamp = args.out / f".ablation_{args.object}.versions"
+    # after a first complete run the variants are expected to be up to date: check them all
+    # at once (a cached variant costs only its key check); otherwise one at a time, since
+    # each would train a reconstruction on the same CPU (the engine's locks keep either safe)
+    with ThreadPoolExecutor(len(VARIANTS) if stamp.exists() else 1) as pool:
+        versions = dict(zip(VARIANTS, pool.map(lambda v: run_variant(args.store, v, extra), VARIANTS)))
+    table_md, figure = args.out / "ablation.md", args.out / f"ablation_{args.object}.png"
     key = repr(sorted((k, v["reconstruct"], v["mesh"], v["evaluate"]) for k, v in versions.items()))
     if table_md.exists() and figure.exists() and stamp.exists() and stamp.read_text() == key:
         table = table_md.read_text()  # nothing changed since the last time: the same table
