@@ -16,10 +16,11 @@ A second run finds everything cached and only prints the table.
 from __future__ import annotations
 
 import argparse
-from concurrent.futures import ThreadPoolExecutor
 import subprocess
-import sys
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+
+from poke_runs import poke_cmd, run_versions
 
 REPO = Path(__file__).resolve().parents[1]
 VARIANTS = ["full", "no_sparsity", "no_fg_sampling", "no_stagewise"]
@@ -27,10 +28,8 @@ METRICS = ["objects.*.rot_mean_deg", "objects.*.rot_max_deg", "objects.*.trans_m
            "objects.*.chamfer", "objects.*.fscore"]
 
 
-def poke(*args: str, capture: bool = True) -> str:
-    exe = Path(sys.executable).parent / "poke"
-    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "pipeline.cli"]
-    proc = subprocess.run([*cmd, *args], cwd=REPO, capture_output=capture, text=True)
+def poke(*args: str) -> str:
+    proc = subprocess.run([*poke_cmd(), *args], cwd=REPO, capture_output=True, text=True)
     if proc.returncode != 0:
         raise SystemExit(f"poke {' '.join(args)} failed:\n{proc.stdout or ''}{proc.stderr or ''}")
     return proc.stdout or ""
@@ -38,8 +37,7 @@ def poke(*args: str, capture: bool = True) -> str:
 
 def run_variant(store: Path, variant: str, extra: list[str]) -> dict[str, str]:
     """Bring the variant up to date; its stage -> version (from the run's own report)."""
-    out = poke("run", "evaluate", "-c", f"configs/ablations/{variant}.yaml", "--store", str(store), *extra)
-    return {l.split()[0]: l.split()[1] for l in out.splitlines() if len(l.split()) >= 3 and l.startswith("  ")}
+    return run_versions(poke("run", "evaluate", "-c", f"configs/ablations/{variant}.yaml", "--store", str(store), *extra))
 
 
 def mesh_figure(store: Path, versions: dict[str, dict[str, str]], name: str, path: Path) -> None:

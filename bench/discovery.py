@@ -19,12 +19,9 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+from poke_runs import poke_cmd, run_versions
+
 REPO = Path(__file__).resolve().parents[1]
-
-
-def poke_cmd() -> list[str]:
-    exe = Path(sys.executable).parent / "poke"
-    return [str(exe)] if exe.exists() else [sys.executable, "-m", "pipeline.cli"]
 
 
 def run_seed(store: Path, seed: int, extra: list[str]) -> dict:
@@ -35,7 +32,7 @@ def run_seed(store: Path, seed: int, extra: list[str]) -> dict:
     if proc.returncode != 0:
         return {"seed": seed, "error": proc.stderr.strip().splitlines()[-1] if proc.stderr else "failed", "wall_s": wall}
     # `show poke` would give the latest version, which a parallel seed may have replaced: find ours
-    version = next(l.split()[1] for l in proc.stdout.splitlines() if l.split()[:1] == ["poke"])
+    version = run_versions(proc.stdout)["poke"]
     m = json.loads(subprocess.run([*poke_cmd(), "show", f"poke@{version}", "--json", "--store", str(store)],
                                   cwd=REPO, capture_output=True, text=True, check=True).stdout)
     gt = json.loads((Path(m["path"]) / "gt" / "gt.json").read_text())

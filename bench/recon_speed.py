@@ -17,9 +17,10 @@ from __future__ import annotations
 import argparse
 import json
 import subprocess
-import sys
 import time
 from pathlib import Path
+
+from poke_runs import poke_cmd, run_versions
 
 REPO = Path(__file__).resolve().parents[1]
 VARIANTS = {"default": [], "paper": ["-c", "configs/variants/paper.yaml"]}
@@ -27,11 +28,6 @@ VARIANTS = {"default": [], "paper": ["-c", "configs/variants/paper.yaml"]}
 # previews are kept few, and meshes use 2 mm voxels (the paper's MLP is slow to query)
 COMMON = ["-s", "reconstruct.mask_frame_stride=120", "-s", "reconstruct.preview_frames=0", "-s", "mesh.voxel_m=0.002",
           "-s", "mesh.colour_views=4"]
-
-
-def poke_cmd() -> list[str]:
-    exe = Path(sys.executable).parent / "poke"
-    return [str(exe)] if exe.exists() else [sys.executable, "-m", "pipeline.cli"]
 
 
 def run_budget(store: Path, variant: str, budget: float) -> dict:
@@ -42,8 +38,7 @@ def run_budget(store: Path, variant: str, budget: float) -> dict:
     wall = time.monotonic() - t0
     if proc.returncode != 0:
         return {"variant": variant, "budget_s": budget, "error": (proc.stderr.strip().splitlines() or ["failed"])[-1]}
-    # `poke show` takes no config: find this run's versions in its output
-    versions = {l.split()[0]: l.split()[1] for l in proc.stdout.splitlines() if len(l.split()) >= 3}
+    versions = run_versions(proc.stdout)
     show = lambda stage: json.loads(subprocess.run([*poke_cmd(), "show", f"{stage}@{versions[stage]}", "--json",
                                                     "--store", str(store)],
                                                    cwd=REPO, capture_output=True, text=True, check=True).stdout)

@@ -41,6 +41,9 @@ def fuse_object(frames, K, width, height, T_world_cam, poses, p: BaselineTSDFPar
     import numpy as np
     import open3d as o3d
 
+    from stages.camera import PinholeCamera
+
+    camera = PinholeCamera(np.asarray(K, dtype=float), width, height)
     vol = o3d.pipelines.integration.ScalableTSDFVolume(
         voxel_length=p.voxel_m, sdf_trunc=p.sdf_trunc_m, color_type=o3d.pipelines.integration.TSDFVolumeColorType.RGB8)
     intr = o3d.camera.PinholeCameraIntrinsic(width, height, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
@@ -55,9 +58,7 @@ def fuse_object(frames, K, width, height, T_world_cam, poses, p: BaselineTSDFPar
         if p.track_against_model and fused > 0:
             model = vol.extract_point_cloud().voxel_down_sample(p.icp_voxel_m)
             if len(model.points) > 100:
-                v, u = np.nonzero(d > 0)
-                z = d[v, u]
-                pts_cam = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], 1)
+                pts_cam, _ = camera.backproject(d)
                 pts_obj = (pts_cam @ T_world_cam[:3, :3].T + T_world_cam[:3, 3] - T_wo[:3, 3]) @ T_wo[:3, :3]
                 src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts_obj)).voxel_down_sample(p.icp_voxel_m)
                 reg = o3d.pipelines.registration.registration_icp(
@@ -89,7 +90,7 @@ def run(ctx) -> None:
     import trimesh
 
     from stages.mesh_extraction import remove_small_components, render_turntable, save_mesh
-    from stages.pose_tracks import read_pose_tracks, write_pose_tracks
+    from stages.pose_tracks import last_kept_index, read_pose_tracks, write_pose_tracks
     from stages.recording import Recording
 
     p: BaselineTSDFParams = ctx.params.baseline_tsdf
@@ -109,14 +110,8 @@ def run(ctx) -> None:
         poses = {t: tracks[obj][t].copy() for t in range(len(tracks[obj]))}
         mesh_o3d, fused = fuse_object([(t, rgb, d, m == obj + 1) for t, rgb, d, m in frames], rec.K, w, h,
                                       rec.T_world_cam, poses, p)
-        # dropped frames hold the pose of the last kept frame before them
-        track, last = [], poses[0]
-        kept_set = set(kept)
-        for t in range(len(tracks[obj])):
-            if t in kept_set:
-                last = poses[t]
-            track.append(last)
-        refined[obj] = track
+        # dropped frames (nothing moved) hold the pose of the last kept frame before them
+        refined[obj] = [poses[kept[i]] for i in last_kept_index(kept, len(tracks[obj]))]
         if len(mesh_o3d.triangles) == 0:
             ctx.log.warning("object %s: the TSDF holds no surface", obj)
             stats[str(obj)] = {"frames_fused": fused, "faces": 0}

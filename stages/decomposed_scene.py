@@ -33,6 +33,7 @@ class DecomposedScene(nn.Module):
         if twist_index is None:
             twist_index = torch.arange(F).expand(K, F)
         self.register_buffer("twist_index", twist_index.long().clone())
+        self.occupancy: list[torch.Tensor] | None = None  # set by update_occupancy
 
     def frame_twists(self) -> torch.Tensor:
         """(K, F, 6) the twist each frame uses."""
@@ -137,7 +138,7 @@ class DecomposedScene(nn.Module):
                 object_samples.append(None)
                 continue
             xo = o_obj[k][ray_i] + t[ray_i, samp_i, None] * d_obj[k][ray_i]
-            if getattr(self, "occupancy", None) is not None:
+            if self.occupancy is not None:
                 state = self._occupancy_at(k, xo)
                 interior = state == 2
                 sigmas[k + 1][ray_i[interior], samp_i[interior]] = 1.0 / obj.beta()

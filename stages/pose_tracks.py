@@ -27,6 +27,13 @@ def write_pose_tracks(out: Path, tracks: dict[int, list[np.ndarray]], stamps_ns,
     (out / "poses.json").write_text(json.dumps(data))
 
 
+def last_kept_index(kept, n_frames: int) -> np.ndarray:
+    """(n_frames,) for every recorded frame, the position in ``kept`` of the last kept frame at
+    or before it (0 before the first): a dropped frame (nothing moved) takes that frame's pose."""
+    idx = np.searchsorted(np.asarray(kept), np.arange(n_frames), side="right") - 1
+    return np.clip(idx, 0, None)
+
+
 def read_pose_tracks(path: Path) -> dict[int, np.ndarray]:
     """``poses.json`` (or its folder) -> object id -> (n_frames, 4, 4) T_world_object."""
     path = Path(path)

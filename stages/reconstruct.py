@@ -121,6 +121,7 @@ def run(ctx) -> None:
     import torch
 
     from stages import reconstruction as R
+    from stages.pose_tracks import write_pose_tracks
     from stages.recording import Recording
 
     p: ReconstructParams = ctx.params.reconstruct
@@ -147,7 +148,8 @@ def run(ctx) -> None:
     ckpt = ctx.outputs["checkpoints"]
     R.save_scene(scene, ckpt, p, bg_box, {k: boxes[k] for k in object_ids}, object_ids, kept, data.T_world_cam)
     poses = R.refined_poses(scene, kept, len(rec.stamps_ns()))
-    R.write_pose_tracks(ctx.outputs["poses"], object_ids, poses, rec.stamps_ns())
+    write_pose_tracks(ctx.outputs["poses"], {k: list(poses[i]) for i, k in enumerate(object_ids)}, rec.stamps_ns(),
+                      "T_world_object, metres; refined by the reconstruction; object frame as in pose_init")
     t1 = time.monotonic()
     R.render_masks(scene, data, object_ids, p, device, ctx.outputs["masks"], ctx.inputs["robot_depth"], ctx.progress)
     R.write_previews(scene, data, p, device, ctx.outputs["previews"])

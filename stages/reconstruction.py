@@ -85,10 +85,9 @@ def load_training_data(rec, kept: list[int], masks_dir: Path, robot_dir: Path, p
                         torch.as_tensor(T[:3, 3], dtype=torch.float32), K, T)
 
 
-def _world_points(data: TrainingData, i: int, mask: np.ndarray) -> np.ndarray:
-    z = data.depth[i].numpy()
-    ok = mask & (z > 0)
-    v, u = np.nonzero(ok)
+def _world_points(data: TrainingData, z: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+    """(N, 3) world points of the pixels of ``mask`` with a depth in ``z`` (H, W metres, 0 = none)."""
+    v, u = np.nonzero((z > 0) if mask is None else (mask & (z > 0)))
     return data.origin.numpy()[None] + data.dirs.numpy()[v, u] * z[v, u, None]
 
 
@@ -106,7 +105,7 @@ def object_box(data: TrainingData, obj: int, T_world_object: np.ndarray, margin_
         mask = data.labels[i].numpy() == obj + 1
         if not mask.any():
             continue
-        p = _world_points(data, i, mask)
+        p = _world_points(data, data.depth[i].numpy(), mask)
         if len(p) > per_frame:
             p = p[rng.choice(len(p), per_frame, replace=False)]
         T = T_world_object[i]
@@ -132,19 +131,12 @@ def object_box(data: TrainingData, obj: int, T_world_object: np.ndarray, margin_
 
 def background_box(data: TrainingData, margin_m: float = 0.03, max_extent_m: float = 4.0):
     """The world box (lo, hi metres) holding every pixel's farthest measured point, plus a margin."""
-    ok = data.z_max.numpy() > 0
-    if not ok.any():
+    pts = _world_points(data, data.z_max.numpy())
+    if len(pts) == 0:
         raise ValueError("no valid depth in any kept frame: cannot bound the background")
-    pts = _world_points_zmax(data)
     lo, hi = pts.min(0) - margin_m, pts.max(0) + margin_m
     hi = np.minimum(hi, lo + max_extent_m)
     return lo.round(4).tolist(), hi.round(4).tolist()
-
-
-def _world_points_zmax(data: TrainingData) -> np.ndarray:
-    z = data.z_max.numpy()
-    v, u = np.nonzero(z > 0)
-    return data.origin.numpy()[None] + data.dirs.numpy()[v, u] * z[v, u, None]
 
 
 def build_scene(p, bg_box, object_boxes, T_init: torch.Tensor, twist_index: torch.Tensor | None = None) -> DecomposedScene:
@@ -368,17 +360,11 @@ def load_scene(checkpoints: Path, device: str | torch.device = "cpu") -> tuple[D
 def refined_poses(scene: DecomposedScene, kept: list[int], n_frames: int) -> np.ndarray:
     """(K, n_frames, 4, 4) T_world_object for every recorded frame: a dropped frame (no object
     moved) takes the pose of the last kept frame before it."""
+    from stages.pose_tracks import last_kept_index
+
     with torch.no_grad():
         T = scene.object_poses().cpu().double().numpy()
-    idx = np.searchsorted(np.asarray(kept), np.arange(n_frames), side="right") - 1
-    return T[:, np.clip(idx, 0, None)]
-
-
-def write_pose_tracks(out: Path, object_ids, poses: np.ndarray, stamps) -> None:
-    from stages.pose_tracks import write_pose_tracks as write
-
-    write(out, {k: list(poses[i]) for i, k in enumerate(object_ids)}, stamps,
-          "T_world_object, metres; refined by the reconstruction; object frame as in pose_init")
+    return T[:, last_kept_index(kept, n_frames)]
 
 
 # -- renderings -----------------------------------------------------------------------------
@@ -451,12 +437,11 @@ def _label_pixels(scene, data, i, counts, device, vv, uu, labels, arm_depth, thr
 def render_masks(scene, data: TrainingData, object_ids, p, device, out: Path, arm_depth_dir: Path, progress) -> None:
     """Rendered label PNGs (0 = none, id + 1 = object id) for every ``mask_frame_stride``-th kept frame."""
     import imageio.v3 as iio
-    from types import SimpleNamespace
-
+    from stages.reconstruct import SampleCounts
     from stages.robot_masks import load_arm_depth
 
     out.mkdir(parents=True, exist_ok=True)
-    counts = SimpleNamespace(background=0, near_depth=0, near_depth_m=0.0, object=p.mask_samples)
+    counts = SampleCounts(background=0, near_depth=0, object=p.mask_samples)
     scene.update_occupancy()
     lut = np.zeros(256, np.uint8)
     for k, oid in enumerate(object_ids):
