@@ -2,14 +2,14 @@
 
     .venv/bin/python bench/ablation.py [--store artifacts] [--object cat] [ARGS for poke run ...]
 
-For each variant in configs/ablations/ (full, no_sparsity, no_fg_sampling, no_stagewise) it
-runs `poke run evaluate -c configs/ablations/<variant>.yaml` (every shared upstream version is
+For each variant in configs/ablations/ (full, no_sparsity, sparsity_all_frames, no_fg_sampling,
+no_stagewise) it runs `poke run evaluate -c configs/ablations/<variant>.yaml` (every shared upstream version is
 reused: only `reconstruct` and what follows it run per variant), tags the variant's
 `reconstruct`, `mesh` and `evaluate` versions with its name, and writes through
 `poke compare reconstruct@full reconstruct@no_sparsity ... --metrics-of evaluate`:
 - `bench/out/ablation.md` / `.csv`: one row per variant, rotation and translation mean / max
   and Chamfer and F-score per object, with deltas against `full`;
-- `bench/out/ablation_<object>.png`: the four meshes of one object side by side (Fig. 7).
+- `bench/out/ablation_<object>.png`: the variants' meshes of one object side by side (Fig. 7).
 A second run finds everything cached and only prints the table.
 """
 
@@ -23,7 +23,7 @@ from pathlib import Path
 from poke_runs import poke_cmd, run_versions
 
 REPO = Path(__file__).resolve().parents[1]
-VARIANTS = ["full", "no_sparsity", "no_fg_sampling", "no_stagewise"]
+VARIANTS = ["full", "no_sparsity", "sparsity_all_frames", "no_fg_sampling", "no_stagewise"]
 METRICS = ["objects.*.rot_mean_deg", "objects.*.rot_max_deg", "objects.*.trans_mean_cm", "objects.*.trans_max_cm",
            "objects.*.chamfer", "objects.*.fscore"]
 

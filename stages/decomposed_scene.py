@@ -86,7 +86,7 @@ class DecomposedScene(nn.Module):
 
         Returns composite()'s dict plus, per object, the samples inside its box (for the
         sparsity and Eikonal losses): ``object_samples`` = [(ray index (M,), t (M,),
-        density (M,), object-frame points (M, 3))]."""
+        density (M,), object-frame points (M, 3), sample index (M,))]."""
         R = origins.shape[0]
         norms = dirs.norm(dim=-1)
         bg = self.background
@@ -153,7 +153,7 @@ class DecomposedScene(nn.Module):
             _, s_k, c_k = obj(xo, vd)
             sigmas[k + 1][ray_i, samp_i] = s_k
             colours[k + 1][ray_i, samp_i] = torch.ones_like(c_k) if object_colour_one else c_k
-            object_samples.append((ray_i, t[ray_i, samp_i], s_k, xo))
+            object_samples.append((ray_i, t[ray_i, samp_i], s_k, xo, samp_i))
         out = composite(t, norms, sigmas, colours)
         out["object_samples"] = object_samples
         out["t"] = t

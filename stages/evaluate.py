@@ -47,13 +47,18 @@ def match_objects(ours: dict, seg: dict, label_of_name: dict, object_ids, min_ov
     return out
 
 
-def pose_errors(track, gt_poses, name: str, kept) -> dict:
+def per_frame_pose_errors(track, gt_poses, name: str, kept):
+    """Rotation (deg) and translation (cm) error (len(kept),) each of ``track`` {frame: 4x4}."""
     import numpy as np
 
     from stages.metrics import relative_pose_errors
 
-    rot, trans = relative_pose_errors([np.asarray(track[t]) for t in kept],
-                                      [np.array(gt_poses[t]["T_world_object"][name]) for t in kept])
+    return relative_pose_errors([np.asarray(track[t]) for t in kept],
+                                [np.array(gt_poses[t]["T_world_object"][name]) for t in kept])
+
+
+def pose_errors(track, gt_poses, name: str, kept) -> dict:
+    rot, trans = per_frame_pose_errors(track, gt_poses, name, kept)
     return {"rot_mean_deg": round(float(rot.mean()), 3), "rot_max_deg": round(float(rot.max()), 3),
             "trans_mean_cm": round(float(trans.mean()), 3), "trans_max_cm": round(float(trans.max()), 3)}
 
@@ -85,6 +90,7 @@ def run(ctx) -> None:
     rendered = {t: iio.imread(rendered_dir / f"{t:06d}.png") for t in kept if (rendered_dir / f"{t:06d}.png").exists()}
     names = match_objects(ours, seg, label_of_name, sorted(init), p.min_match_overlap, ctx.log)
     init_results, results, mf_results = {}, {}, {}
+    curves: dict[str, dict[str, tuple]] = {}
     t0 = kept[0]
 
     def geometry(mesh_path, track, name):
@@ -107,6 +113,8 @@ def run(ctx) -> None:
             mf_results[name] = {"proposal": obj, **pose_errors(mf_poses[obj], gt_poses, name, kept),
                                 **geometry(ctx.inputs["mf_meshes"] / f"object_{obj}.ply", mf_poses[obj], name),
                                 "mask_iou": init_results[name]["mask_iou"]}
+        curves[name] = {method: per_frame_pose_errors(track[obj], gt_poses, name, kept)
+                        for method, track in (("init", init), ("MF", mf_poses), ("ours", refined)) if obj in track}
         r["mask_iou"] = round(accumulated_iou((rendered[t] == k, seg[t] == lab) for t in rendered), 4)
         r["mask_frames"] = len(rendered)
         results[name] = r
@@ -120,11 +128,37 @@ def run(ctx) -> None:
     tables = ctx.outputs["tables"]
     tables.mkdir()
     write_tables(tables, init_results, results, discovery, mf_results)
+    plot_pose_errors(curves, kept, tables / "pose_errors.png")
     ctx.metrics["init"] = {"objects": init_results}
     ctx.metrics["mf"] = {"objects": mf_results}
     ctx.metrics["objects"] = results
     ctx.metrics["discovery"] = discovery
     print((tables / "reconstruction.md").read_text())
+
+
+def plot_pose_errors(curves: dict, kept: list[int], path) -> None:
+    """``pose_errors.png``: per object (rows), rotation (deg) and translation (cm) error against
+    the frame index for each method; ``curves`` {object: {method: (rot (F,), trans (F,))}}."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if not curves:
+        return
+    fig, axes = plt.subplots(len(curves), 2, figsize=(11, 2.6 * len(curves)), squeeze=False)
+    for row, (name, methods) in zip(axes, curves.items()):
+        for method, (rot, trans) in methods.items():
+            row[0].plot(kept, rot, label=method, lw=1)
+            row[1].plot(kept, trans, label=method, lw=1)
+        row[0].set_ylabel(f"{name}\nrotation error (deg)")
+        row[1].set_ylabel("translation error (cm)")
+        row[0].legend(fontsize=8)
+    for ax in axes[-1]:
+        ax.set_xlabel("frame")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
 
 
 def _f(v, fmt):

@@ -71,6 +71,12 @@ class LossWeights:
     eikonal: float = 0.1  # w3
     sparsity: float = 2e-5  # w4, for a batch of 1024 rays (scaled to the batch size)
     sparsity_decay: float = 200.0  # w in w_sp = exp(-w max(z_m - z_i, 0)), paper units
+    # z_m: "all_frames" = the paper's, each pixel's largest depth over all frames;
+    # "support_plane" = that, or where the ray meets the table plane if that is farther
+    sparsity_depth: str = "support_plane"
+    # True: a sample in front of z_m is weighted by the ray's transmittance there (occluded
+    # object insides are not penalised); False: the paper's, every sample alike
+    sparsity_visible_only: bool = True
     pose_smoothness: float = 0.005  # L1 between consecutive frames' pose corrections
     paper_units_per_metre: float = 2.5
 
@@ -83,7 +89,8 @@ class Schedule:
     freeze_poses_last: float = 0.1  # share of the joint iterations at the end with poses fixed
     lr_grid: float = 0.02  # grid features
     lr_network: float = 0.002  # MLP weights and beta
-    lr_poses: float = 0.001  # the paper's (5e-3 was tried: unstable, up to 24 cm off)
+    lr_poses: float = 0.001  # translation part of the twists, m per step (5e-3 was tried: unstable, up to 24 cm off)
+    lr_pose_rotation: float = 0.001  # rotation part, rad per step (0.005 tried: box 5.2 -> 4.6 deg, cat 5.1 -> 5.4)
     lr_decay: float = 0.1  # each phase's learning rates decay exponentially to this share
     # > 0: a wall-clock budget for the whole training, shared among the phases in proportion
     # to their iterations (bench/recon_speed.py); the result then depends on the machine
@@ -98,6 +105,10 @@ class ReconstructParams:
     rays_per_batch: int = 1024
     frames_per_batch: int = 32  # a batch's rays come from this many frames (0 = any frame)
     share_static_poses: bool = True  # a frame where an object has no mask reuses the previous frame's pose twist
+    # label an object at rest (no flow mask) with its last mask from when it moved, so that
+    # the background never learns it and the object's rays come from every frame
+    rest_masks: bool = True
+    rest_mask_depth_tol_m: float = 0.02
     sampling: str = "foreground"  # joint phase: "foreground" (the paper's) or "uniform"
     object_fraction: float = 0.5
     eikonal_points: int = 1024  # per object per iteration, half at ray samples, half uniform in the box
@@ -107,7 +118,7 @@ class ReconstructParams:
     losses: LossWeights = field(default_factory=LossWeights)
     schedule: Schedule = field(default_factory=Schedule)
     box_margin_m: float = 0.02  # around the object's points, in its frame
-    mask_frame_stride: int = 3  # render masks for every n-th kept frame (the IoU is over those)
+    mask_frame_stride: int = 4  # render masks for every n-th kept frame (the IoU is over those)
     mask_samples: int = 48
     preview_frames: int = 3  # 0 = none
 
@@ -134,13 +145,18 @@ def run(ctx) -> None:
     init = json.loads((ctx.inputs["poses"] / "poses.json").read_text())["objects"]
     if not init:
         raise ValueError(f"{ctx.inputs['poses']}: no object pose tracks: nothing to reconstruct")
-    data = R.load_training_data(rec, kept, ctx.inputs["masks"], ctx.inputs["robot_masks"], ctx.progress)
+    plane = json.loads((ctx.inputs["proposals"] / "plane.json").read_text())
+    data = R.load_training_data(rec, kept, ctx.inputs["masks"], ctx.inputs["robot_masks"], ctx.progress,
+                                (np.asarray(plane["normal"]), float(plane["offset"])))
     object_ids = sorted(int(k) for k in init)
     T_init = np.stack([[np.array(init[str(k)][t]["T_world_object"]) for t in kept] for k in object_ids])
     boxes = {k: R.object_box(data, k, T_init[i], p.box_margin_m) for i, k in enumerate(object_ids)}
     bg_box = R.background_box(data)
     ctx.log.info("background box %s; object boxes %s", bg_box, boxes)
     twists = R.static_twist_index(data.labels, object_ids) if p.share_static_poses else None
+    if p.rest_masks:
+        data.labels = torch.from_numpy(R.rest_frame_labels(data.labels.numpy(), data.robot.numpy(), data.depth.numpy(),
+                                                           p.rest_mask_depth_tol_m))
     scene = R.build_scene(p, bg_box, [boxes[k] for k in object_ids], torch.as_tensor(T_init), twists).to(device)
     t0 = time.monotonic()
     history = R.train(scene, data, p, device, ctx.progress, ctx.log)
@@ -169,7 +185,8 @@ STAGE = Stage(
     name="reconstruct",
     run=run,
     inputs={"recording": "poke.recording", "frames": "frames.frames", "masks": "masks.masks",
-            "robot_masks": "robot_masks.masks", "robot_depth": "robot_masks.depth", "poses": "pose_init.poses"},
+            "robot_masks": "robot_masks.masks", "robot_depth": "robot_masks.depth", "poses": "pose_init.poses",
+            "proposals": "proposals.proposals"},
     params={"reconstruct": ReconstructParams},
     outputs={"checkpoints": "checkpoints", "poses": "poses", "masks": "masks", "previews": "previews"},
     description="background NeRF + one VolSDF per object with per-frame poses, trained stage-wise",

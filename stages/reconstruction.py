@@ -33,6 +33,8 @@ class TrainingData:
     """The kept frames, on the CPU: rgb (F, H, W, 3) uint8, depth (F, H, W) float32 metres
     (0 = none), labels (F, H, W) uint8 (object k has label k + 1), robot (F, H, W) bool,
     z_max (H, W) float32 (each pixel's largest depth over the frames, 0 = never measured),
+    z_support (H, W) float32 (z_max or, where farther, the depth at which the pixel's ray meets
+    the support plane: the background surface under objects that never leave a pixel),
     dirs (H, W, 3) world ray directions with camera-z component 1, origin (3,) metres."""
 
     kept: list[int]
@@ -41,6 +43,7 @@ class TrainingData:
     labels: torch.Tensor
     robot: torch.Tensor
     z_max: torch.Tensor
+    z_support: torch.Tensor
     dirs: torch.Tensor
     origin: torch.Tensor
     K: np.ndarray
@@ -55,10 +58,14 @@ class TrainingData:
         f, v, u = (torch.as_tensor(np.asarray(a), dtype=torch.long) for a in (f, v, u))
         return {"frames": f.to(device), "origins": self.origin.expand(len(f), 3).to(device),
                 "dirs": self.dirs[v, u].to(device), "rgb": (self.rgb[f, v, u].float() / 255).to(device),
-                "depth": self.depth[f, v, u].to(device), "z_max": self.z_max[v, u].to(device)}
+                "depth": self.depth[f, v, u].to(device), "z_max": self.z_max[v, u].to(device),
+                "z_support": self.z_support[v, u].to(device)}
 
 
-def load_training_data(rec, kept: list[int], masks_dir: Path, robot_dir: Path, progress) -> TrainingData:
+def load_training_data(rec, kept: list[int], masks_dir: Path, robot_dir: Path, progress,
+                       plane: tuple[np.ndarray, float] | None = None) -> TrainingData:
+    """The kept frames of ``rec`` with their masks; ``plane`` = (unit normal (3,), offset m) of
+    the support plane n.x + offset = 0 in the world frame (None: z_support = z_max)."""
     import imageio.v3 as iio
 
     w, h = rec.image_size
@@ -80,9 +87,22 @@ def load_training_data(rec, kept: list[int], masks_dir: Path, robot_dir: Path, p
     u, v = np.meshgrid(np.arange(w), np.arange(h))
     d_cam = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u, dtype=float)], -1)
     dirs = d_cam @ T[:3, :3].T
+    z_max = depth.max(0)
+    z_support = z_max if plane is None else np.maximum(z_max, plane_depth(dirs, T[:3, 3], *plane))
     return TrainingData(kept, torch.from_numpy(rgb), torch.from_numpy(depth), torch.from_numpy(labels),
-                        torch.from_numpy(robot), torch.from_numpy(depth.max(0)), torch.from_numpy(dirs.astype(np.float32)),
+                        torch.from_numpy(robot), torch.from_numpy(z_max), torch.from_numpy(z_support.astype(np.float32)),
+                        torch.from_numpy(dirs.astype(np.float32)),
                         torch.as_tensor(T[:3, 3], dtype=torch.float32), K, T)
+
+
+def plane_depth(dirs: np.ndarray, origin: np.ndarray, normal: np.ndarray, offset: float) -> np.ndarray:
+    """(...) depth (metres along the camera z) at which rays ``origin`` (3,) + t ``dirs`` (..., 3)
+    (camera-z component 1) meet the plane n.x + offset = 0; 0 where they never do in front."""
+    n = np.asarray(normal, dtype=np.float64)
+    nd = dirs @ n
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = -(float(origin @ n) + offset) / nd
+    return np.where(np.isfinite(t) & (t > 0), t, 0.0)
 
 
 def _world_points(data: TrainingData, z: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
@@ -161,18 +181,42 @@ def static_twist_index(labels: torch.Tensor, object_ids: list[int]) -> torch.Ten
     return out
 
 
+def rest_frame_labels(labels: np.ndarray, robot: np.ndarray, depth: np.ndarray, depth_tol_m: float) -> np.ndarray:
+    """Object masks for the frames where an object is at rest (the flow masks only cover it
+    while it moves): a frame without object k's mask takes the mask of k's nearest earlier
+    masked frame (before k's first motion: its first masked frame), since the object has not
+    moved since; pixels of the robot, of another object's mask, or whose depth differs from the
+    source frame's by more than ``depth_tol_m`` are left out.
+
+    labels (F, H, W) uint8 (object k = k + 1), robot (F, H, W) bool, depth (F, H, W) metres
+    (0 = none) -> (F, H, W) uint8."""
+    out = labels.copy()
+    for k in (int(x) for x in np.unique(labels) if x > 0):
+        has = (labels == k).reshape(len(labels), -1).any(1)
+        masked = np.flatnonzero(has)
+        for f in np.flatnonzero(~has):
+            before = masked[masked < f]
+            src = before[-1] if len(before) else masked[0]
+            d_f, d_s = depth[f], depth[src]
+            agree = (d_f <= 0) | (d_s <= 0) | (np.abs(d_f - d_s) <= depth_tol_m)
+            out[f][(labels[src] == k) & ~robot[f] & (out[f] == 0) & agree] = k
+    return out
+
+
 class RowwiseAdam:
     """Adam on the pose twists (K, F, 6) that updates only the rows a batch touched (a frame
-    that no ray saw keeps its moments and its value: no stale-momentum drift)."""
+    that no ray saw keeps its moments and its value: no stale-momentum drift). ``lr`` is a
+    scalar or one rate per twist component (6,)."""
 
-    def __init__(self, param: torch.Tensor, lr: float, betas=(0.9, 0.99), eps: float = 1e-12):
+    def __init__(self, param: torch.Tensor, lr, betas=(0.9, 0.99), eps: float = 1e-12):
         self.param, self.lr, self.betas, self.eps = param, lr, betas, eps
         self.m = torch.zeros_like(param)
         self.v = torch.zeros_like(param)
         self.t = torch.zeros(param.shape[:2], device=param.device)
 
     @torch.no_grad()
-    def step(self, lr: float) -> None:
+    def step(self, lr) -> None:
+        """One step with rate ``lr``: a scalar or a (6,) tensor, one per twist component."""
         g = self.param.grad
         if g is None:
             return
@@ -206,9 +250,13 @@ def _param_groups(modules, sched):
 
 
 def sparsity_weight(z_max: torch.Tensor, z: torch.Tensor, decay_per_m: float) -> torch.Tensor:
-    """The paper's w_sp = exp(-w max(z_m - z_i, 0)): 1 on and behind the farthest depth z_m
-    the ray ever measured, decaying in front of it; 1 where the ray never measured depth."""
+    """The paper's w_sp = exp(-w max(z_m - z_i, 0)) at sample depths z (metres): 1 on and
+    behind the ray's background depth z_m, decaying in front of it (``decay_per_m`` per metre);
+    1 where z_m is 0 (the ray never measured depth)."""
     return torch.where(z_max > 0, torch.exp(-decay_per_m * (z_max - z).clamp_min(0)), torch.ones_like(z))
+
+
+SPARSITY_DEPTHS = ("support_plane", "all_frames")
 
 
 def training_losses(scene: DecomposedScene, out: dict, batch: dict, p, phase: str, generator) -> dict:
@@ -221,14 +269,26 @@ def training_losses(scene: DecomposedScene, out: dict, batch: dict, p, phase: st
     losses["depth"] = ((out["depth"] - batch["depth"]).abs()[valid].mean() * units if valid.any()
                        else out["depth"].sum() * 0)
     eik = sparsity = out["rgb"].new_zeros(())
+    if w.sparsity_depth not in SPARSITY_DEPTHS:
+        raise ValueError(f"reconstruct.losses.sparsity_depth must be one of {SPARSITY_DEPTHS}, got {w.sparsity_depth!r}")
     if phase != "background":
         decay = w.sparsity_decay * units  # per metre
+        # z_m stands for the background surface behind the ray. "all_frames": the paper's, the
+        # largest depth over all frames (where an object never leaves a pixel that is the object's
+        # own far side, and the loss hollows the object out); "support_plane": no nearer than
+        # where the ray meets the table plane
+        z_key = "z_max" if w.sparsity_depth == "all_frames" else "z_support"
         for k, samples in enumerate(out["object_samples"]):
             if samples is None:
                 continue
-            ray_i, t, sigma, xo = samples
-            z_m = batch["z_max"][ray_i]
+            ray_i, t, sigma, xo, samp_i = samples
+            z_m = batch[z_key][ray_i]
             w_sp = sparsity_weight(z_m, t, decay)
+            if w.sparsity_visible_only:
+                # in front of the background surface only what the ray can see counts: an
+                # object's occluded inside (its unobserved bottom on the table) is not "empty"
+                seen = out["transmittance"][ray_i, samp_i].detach()
+                w_sp = w_sp * torch.where((z_m > 0) & (t < z_m), seen, torch.ones_like(seen))
             sparsity = sparsity + (w_sp * (1 - torch.exp(-sigma / units))).sum() * (1024.0 / n_rays)
             obj = scene.objects[k]
             n = p.eikonal_points // 2
@@ -282,7 +342,11 @@ def train(scene: DecomposedScene, data: TrainingData, p, device, progress, log) 
         poses_on = phase == "joint"
         scene.pose_twists.requires_grad_(poses_on)
         opt = torch.optim.Adam(groups, betas=(0.9, 0.99), eps=1e-15 if device.type == "cuda" else 1e-12)
-        pose_opt = RowwiseAdam(scene.pose_twists, sched.lr_poses) if poses_on else None
+        # twist = (translation rho (m), rotation phi (rad)): Adam moves each component by about
+        # its rate per step, so the rotation gets its own (a 1 mm step and a 1 mrad step move an
+        # object's surface by very different amounts)
+        pose_lr = torch.tensor([sched.lr_poses] * 3 + [sched.lr_pose_rotation] * 3, device=device)
+        pose_opt = RowwiseAdam(scene.pose_twists, pose_lr) if poses_on else None
         share = sched.max_train_s * n_iter / total if sched.max_train_s > 0 else math.inf
         start = time.monotonic()
         bar = progress(range(n_iter), desc=f"reconstruct: {phase}", unit="it")
@@ -307,7 +371,7 @@ def train(scene: DecomposedScene, data: TrainingData, p, device, progress, log) 
             losses["total"].backward()
             opt.step()
             if pose_opt is not None and scene.pose_twists.requires_grad:
-                pose_opt.step(sched.lr_poses * decay)
+                pose_opt.step(pose_lr * decay)
                 scene.pose_twists.grad = None
             for k in history:
                 history[k].append(phase if k == "phase" else float(losses[k].detach()))

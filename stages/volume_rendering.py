@@ -42,7 +42,8 @@ def composite(t: torch.Tensor, dir_norms: torch.Tensor, sigmas: torch.Tensor, co
 
     sigmas: (F, R, S) densities (1/m) of F fields; colours: (F, R, S, 3).
     Returns rgb (R, 3), depth (R,) (the expected t), opacity (R,), field_opacity (F, R),
-    weights (R, S) (T_i alpha_i)."""
+    weights (R, S) (T_i alpha_i), transmittance (R, S) (T_i: the share of the ray reaching
+    sample i)."""
     delta = torch.cat([t[:, 1:] - t[:, :-1], torch.full_like(t[:, :1], last_delta_m)], -1) * dir_norms[:, None]
     sigma_bar = sigmas.sum(0)
     alpha = 1 - torch.exp(-sigma_bar * delta)
@@ -52,4 +53,4 @@ def composite(t: torch.Tensor, dir_norms: torch.Tensor, sigmas: torch.Tensor, co
     field_weights = weights[None] * share  # (F, R, S)
     rgb = (field_weights[..., None] * colours).sum((0, 2))
     return {"rgb": rgb, "depth": (weights * t).sum(-1), "opacity": weights.sum(-1),
-            "field_opacity": field_weights.sum(-1), "weights": weights}
+            "field_opacity": field_weights.sum(-1), "weights": weights, "transmittance": trans}

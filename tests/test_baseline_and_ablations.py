@@ -72,6 +72,7 @@ def test_ablation_variants_change_only_the_reconstruction():
     full = _flat(_config("-c", "configs/ablations/full.yaml"))
     assert full == _flat(_config())  # "full" is the default
     expected = {"no_sparsity": {"reconstruct.losses.sparsity"},
+                "sparsity_all_frames": {"reconstruct.losses.sparsity_depth"},
                 "no_fg_sampling": {"reconstruct.sampling"},
                 "no_stagewise": {"reconstruct.schedule.background_iterations", "reconstruct.schedule.object_iterations",
                                  "reconstruct.schedule.joint_iterations"}}

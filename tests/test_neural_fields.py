@@ -14,7 +14,7 @@ from stages.geometry import rotvec_to_matrix
 from stages.neural_fields import BackgroundField, ObjectSDF, laplace_cdf, volsdf_density
 from stages.ray_sampling import RaySampler
 from stages.reconstruct import BackgroundFieldParams, ObjectFieldParams, SampleCounts
-from stages.reconstruction import sparsity_weight
+from stages.reconstruction import plane_depth, rest_frame_labels, sparsity_weight
 from stages.se3 import se3_exp, se3_log, so3_exp
 from stages.volume_rendering import composite, ray_box_intersection, stratified_samples
 
@@ -94,6 +94,30 @@ def test_sparsity_weight_is_one_behind_the_farthest_depth_and_decays_in_front():
     w = sparsity_weight(z_m, z, 500.0)
     assert w[0] == 1 and w[1] == 1 and w[3] == 1  # behind, on, and never measured
     assert float(w[2]) == pytest.approx(math.exp(-5.0), rel=1e-4)
+
+
+def test_plane_depth_of_rays_meeting_the_table():
+    origin = np.array([0.0, 0.0, 1.0])  # 1 m above the plane z = 0.02
+    dirs = np.array([[0.0, 0.0, -1.0], [0.5, 0.0, -1.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    z = plane_depth(dirs, origin, np.array([0.0, 0.0, 1.0]), -0.02)
+    assert z[:2].tolist() == [pytest.approx(0.98), pytest.approx(0.98)]  # depth along the camera axis
+    assert z[2] == 0 and z[3] == 0  # parallel, and pointing away
+
+
+def test_rest_frame_labels_carry_the_last_moving_mask():
+    labels = np.zeros((4, 3, 4), np.uint8)
+    labels[1, 0, :2] = 1  # object 1 moves in frame 1 only
+    labels[0, 2, 3] = 2  # object 2 moves in frame 0 only
+    robot = np.zeros((4, 3, 4), bool)
+    robot[3, 0, 0] = True  # the arm covers a pixel in frame 3
+    depth = np.ones((4, 3, 4), np.float32)
+    depth[2, 0, 1] = 1.5  # something else in front in frame 2
+    out = rest_frame_labels(labels, robot, depth, 0.02)
+    assert out[0, 0].tolist() == [1, 1, 0, 0]  # before its first motion: its first mask
+    assert out[2, 0].tolist() == [1, 0, 0, 0]  # the depth disagrees at (0, 1)
+    assert out[3, 0].tolist() == [0, 1, 0, 0]  # the robot pixel stays unlabelled
+    assert (out[1:, 2, 3] == 2).all() and (out[:, 1] == 0).all()
+    assert np.array_equal(out[labels > 0], labels[labels > 0])  # moving frames unchanged
 
 
 def test_ray_sampler_rules():
