@@ -77,6 +77,9 @@ class LossWeights:
     # True: a sample in front of z_m is weighted by the ray's transmittance there (occluded
     # object insides are not penalised); False: the paper's, every sample alike
     sparsity_visible_only: bool = True
+    # samples up to this far (m) behind z_m are not penalised: an object's unobserved bottom
+    # on the table (0 = the paper's; at 0 the loss lifted the bottoms by 1.5-3.5 cm)
+    sparsity_behind_band_m: float = 0.02
     pose_smoothness: float = 0.005  # L1 between consecutive frames' pose corrections
     paper_units_per_metre: float = 2.5
 

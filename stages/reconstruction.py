@@ -289,6 +289,11 @@ def training_losses(scene: DecomposedScene, out: dict, batch: dict, p, phase: st
                 # object's occluded inside (its unobserved bottom on the table) is not "empty"
                 seen = out["transmittance"][ray_i, samp_i].detach()
                 w_sp = w_sp * torch.where((z_m > 0) & (t < z_m), seen, torch.ones_like(seen))
+            if w.sparsity_behind_band_m > 0:
+                # the unobserved underside of an object resting on the table lies just behind
+                # z_m: nothing in the images holds it there, so the loss would lift it
+                band = (z_m > 0) & (t >= z_m) & (t < z_m + w.sparsity_behind_band_m)
+                w_sp = torch.where(band, torch.zeros_like(w_sp), w_sp)
             sparsity = sparsity + (w_sp * (1 - torch.exp(-sigma / units))).sum() * (1024.0 / n_rays)
             obj = scene.objects[k]
             n = p.eikonal_points // 2

@@ -222,3 +222,29 @@ def test_frames_where_an_object_has_no_mask_share_the_previous_frames_pose():
     moved = (scene.pose_twists.detach() != before).any(-1)
     assert moved.nonzero().tolist() == [[0, 2]]
     assert float(before[0, 2, 1] - scene.pose_twists.detach()[0, 2, 1]) == pytest.approx(1e-3, rel=1e-3)
+
+
+def test_sparsity_spares_the_band_just_behind_the_background_surface():
+    from dataclasses import replace
+
+    from stages.reconstruct import ReconstructParams
+    from stages.reconstruction import build_scene, training_losses
+
+    p = ReconstructParams()
+    scene = build_scene(p, ([-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]), [([-0.1] * 3, [0.1] * 3)],
+                        torch.eye(4, dtype=torch.float64)[None, None].expand(1, 1, 4, 4).clone())
+    # one ray, z_m = 1 m; samples 1 cm and 5 cm behind it, seen through (transmittance 1)
+    t = torch.tensor([1.01, 1.05])
+    samples = (torch.zeros(2, dtype=torch.long), t, torch.full((2,), 500.0), torch.zeros(2, 3), torch.arange(2))
+    out = {"rgb": torch.zeros(1, 3), "depth": torch.ones(1), "object_samples": [samples],
+           "transmittance": torch.ones(1, 2)}
+    batch = {"rgb": torch.zeros(1, 3), "depth": torch.ones(1), "z_max": torch.ones(1), "z_support": torch.ones(1)}
+    g = torch.Generator().manual_seed(0)
+
+    def sparsity(band_m):
+        q = replace(p, losses=replace(p.losses, sparsity_behind_band_m=band_m))
+        return float(training_losses(scene, out, batch, q, "joint", g)["sparsity"])
+
+    per_sample = (1 - math.exp(-500.0 / 2.5)) * 1024
+    assert sparsity(0.0) == pytest.approx(2 * per_sample, rel=1e-5)  # the paper's: both count fully
+    assert sparsity(0.02) == pytest.approx(per_sample, rel=1e-5)  # only the one beyond the 2 cm band
