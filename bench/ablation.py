@@ -3,8 +3,9 @@
     .venv/bin/python bench/ablation.py [--store artifacts] [--object cat] [ARGS for poke run ...]
 
 For each variant in configs/ablations/ (full, no_sparsity, sparsity_all_frames, no_fg_sampling,
-no_stagewise) it runs `poke run evaluate -c configs/ablations/<variant>.yaml` (every shared upstream version is
-reused: only `reconstruct` and what follows it run per variant), tags the variant's
+no_stagewise) it runs `poke run evaluate -c configs/ablations/<variant>.yaml` (every shared
+upstream version is reused: only `reconstruct` and what follows it run per variant), tags the
+variant's
 `reconstruct`, `mesh` and `evaluate` versions with its name, and writes through
 `poke compare reconstruct@full reconstruct@no_sparsity ... --metrics-of evaluate`:
 - `bench/out/ablation.md` / `.csv`: one row per variant, rotation and translation mean / max

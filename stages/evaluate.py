@@ -57,8 +57,8 @@ def per_frame_pose_errors(track, gt_poses, name: str, kept):
                                 [np.array(gt_poses[t]["T_world_object"][name]) for t in kept])
 
 
-def pose_errors(track, gt_poses, name: str, kept) -> dict:
-    rot, trans = per_frame_pose_errors(track, gt_poses, name, kept)
+def pose_error_summary(rot, trans) -> dict:
+    """Mean and max of per-frame rotation (deg) and translation (cm) errors (F,) each."""
     return {"rot_mean_deg": round(float(rot.mean()), 3), "rot_max_deg": round(float(rot.max()), 3),
             "trans_mean_cm": round(float(trans.mean()), 3), "trans_max_cm": round(float(trans.max()), 3)}
 
@@ -105,16 +105,16 @@ def run(ctx) -> None:
     for obj, name in names.items():
         k, lab = obj + 1, label_of_name[name]
         frames = [t for t in kept if (ours[t] == k).any()]
+        curves[name] = errors = {method: per_frame_pose_errors(track[obj], gt_poses, name, kept)
+                                 for method, track in (("init", init), ("MF", mf_poses), ("ours", refined)) if obj in track}
         init_results[name] = {"proposal": obj, "mask_iou": round(accumulated_iou((ours[t] == k, seg[t] == lab) for t in frames), 4),
-                              "mask_frames": len(frames), **pose_errors(init[obj], gt_poses, name, kept)}
-        r = {"proposal": obj, **pose_errors(refined[obj], gt_poses, name, kept),
+                              "mask_frames": len(frames), **pose_error_summary(*errors["init"])}
+        r = {"proposal": obj, **pose_error_summary(*errors["ours"]),
              **geometry(ctx.inputs["meshes"] / f"object_{obj}.ply", refined[obj], name)}
         if obj in mf_poses:
-            mf_results[name] = {"proposal": obj, **pose_errors(mf_poses[obj], gt_poses, name, kept),
+            mf_results[name] = {"proposal": obj, **pose_error_summary(*errors["MF"]),
                                 **geometry(ctx.inputs["mf_meshes"] / f"object_{obj}.ply", mf_poses[obj], name),
                                 "mask_iou": init_results[name]["mask_iou"]}
-        curves[name] = {method: per_frame_pose_errors(track[obj], gt_poses, name, kept)
-                        for method, track in (("init", init), ("MF", mf_poses), ("ours", refined)) if obj in track}
         r["mask_iou"] = round(accumulated_iou((rendered[t] == k, seg[t] == lab) for t in rendered), 4)
         r["mask_frames"] = len(rendered)
         results[name] = r

@@ -274,9 +274,8 @@ def training_losses(scene: DecomposedScene, out: dict, batch: dict, p, phase: st
     if phase != "background":
         decay = w.sparsity_decay * units  # per metre
         # z_m stands for the background surface behind the ray. "all_frames": the paper's, the
-        # largest depth over all frames (where an object never leaves a pixel that is the object's
-        # own far side, and the loss hollows the object out); "support_plane": no nearer than
-        # where the ray meets the table plane
+        # largest depth over all frames (where an object never leaves a pixel, that is the
+        # object's own far side); "support_plane": no nearer than where the ray meets the table
         z_key = "z_max" if w.sparsity_depth == "all_frames" else "z_support"
         for k, samples in enumerate(out["object_samples"]):
             if samples is None:
@@ -286,7 +285,7 @@ def training_losses(scene: DecomposedScene, out: dict, batch: dict, p, phase: st
             w_sp = sparsity_weight(z_m, t, decay)
             if w.sparsity_visible_only:
                 # in front of the background surface only what the ray can see counts: an
-                # object's occluded inside (its unobserved bottom on the table) is not "empty"
+                # object's inside, occluded by its own front surface, is not "empty"
                 seen = out["transmittance"][ray_i, samp_i].detach()
                 w_sp = w_sp * torch.where((z_m > 0) & (t < z_m), seen, torch.ones_like(seen))
             if w.sparsity_behind_band_m > 0:
