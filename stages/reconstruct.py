@@ -81,6 +81,11 @@ class LossWeights:
     # on the table (0 = the paper's; at 0 the loss lifted the bottoms by 1.5-3.5 cm)
     sparsity_behind_band_m: float = 0.02
     pose_smoothness: float = 0.005  # L1 between consecutive frames' pose corrections
+    # |SDF| at the measured surface points inside each object's mask, truncated at
+    # surface_truncation_m (paper units like the depth term; 0 = the paper's, which has none):
+    # a direct geometric pull of every frame's pose onto the shared shape
+    surface: float = 0.0
+    surface_truncation_m: float = 0.01
     paper_units_per_metre: float = 2.5
 
 
@@ -90,6 +95,13 @@ class Schedule:
     object_iterations: int = 300
     joint_iterations: int = 1200
     freeze_poses_last: float = 0.1  # share of the joint iterations at the end with poses fixed
+    # "anchor": the objects phase learns each object from the frames that share frame 0's pose
+    # only (its pose there is exact), so later frames register to that shape instead of
+    # baking their initial pose errors into it; "all": every frame (the paper's)
+    object_phase_frames: str = "all"
+    # share of the joint iterations at the start in which the object fields are held and only
+    # the poses (and the background) move
+    joint_pose_warmup: float = 0.0
     lr_grid: float = 0.02  # grid features
     lr_network: float = 0.002  # MLP weights and beta
     lr_poses: float = 0.001  # translation part of the twists, m per step (5e-3 was tried: unstable, up to 24 cm off)
@@ -112,6 +124,14 @@ class ReconstructParams:
     # the background never learns it and the object's rays come from every frame
     rest_masks: bool = True
     rest_mask_depth_tol_m: float = 0.02
+    # "warped": a rest frame's mask is the fullest of the rest_mask_window nearest masked frames
+    # after dropping its pixels outside the object's box, carried over by the initial poses;
+    # "nearest": the nearest masked frame's mask copied as it is
+    # (warped: the training labels' IoU with the true masks over all kept frames rose from
+    # 0.45 / 0.37 / 0.66 to 0.87 / 0.85 / 0.83 (box / duck / cat), but the box's pose error grew
+    # 4.95 -> 5.66 deg: the default stays "nearest")
+    rest_mask_source: str = "nearest"
+    rest_mask_window: int = 8
     sampling: str = "foreground"  # joint phase: "foreground" (the paper's) or "uniform"
     object_fraction: float = 0.5
     eikonal_points: int = 1024  # per object per iteration, half at ray samples, half uniform in the box
@@ -157,9 +177,16 @@ def run(ctx) -> None:
     bg_box = R.background_box(data)
     ctx.log.info("background box %s; object boxes %s", bg_box, boxes)
     twists = R.static_twist_index(data.labels, object_ids) if p.share_static_poses else None
+    if p.rest_mask_source not in ("warped", "nearest"):
+        raise ValueError(f"reconstruct.rest_mask_source must be 'warped' or 'nearest', got {p.rest_mask_source!r}")
     if p.rest_masks:
+        geometry = None if p.rest_mask_source == "nearest" else R.MaskGeometry(
+            data.K, data.T_world_cam, {k + 1: T_init[i] for i, k in enumerate(object_ids)},
+            {k + 1: boxes[k] for k in object_ids})
         data.labels = torch.from_numpy(R.rest_frame_labels(data.labels.numpy(), data.robot.numpy(), data.depth.numpy(),
-                                                           p.rest_mask_depth_tol_m))
+                                                           p.rest_mask_depth_tol_m, geometry, p.rest_mask_window))
+    # from here on object i of the scene (in object_ids' order) has label i + 1
+    data.labels = R.relabel(data.labels, object_ids)
     scene = R.build_scene(p, bg_box, [boxes[k] for k in object_ids], torch.as_tensor(T_init), twists).to(device)
     t0 = time.monotonic()
     history = R.train(scene, data, p, device, ctx.progress, ctx.log)

@@ -31,7 +31,8 @@ def pick_device(name: str) -> torch.device:
 @dataclass
 class TrainingData:
     """The kept frames, on the CPU: rgb (F, H, W, 3) uint8, depth (F, H, W) float32 metres
-    (0 = none), labels (F, H, W) uint8 (object k has label k + 1), robot (F, H, W) bool,
+    (0 = none), labels (F, H, W) uint8 (object id k has label k + 1 as loaded; ``reconstruct``
+    relabels them so that the scene's i-th object has i + 1), robot (F, H, W) bool,
     z_max (H, W) float32 (each pixel's largest depth over the frames, 0 = never measured),
     z_support (H, W) float32 (z_max or, where farther, the depth at which the pixel's ray meets
     the support plane: the background surface under objects that never leave a pixel),
@@ -58,7 +59,8 @@ class TrainingData:
         f, v, u = (torch.as_tensor(np.asarray(a), dtype=torch.long) for a in (f, v, u))
         return {"frames": f.to(device), "origins": self.origin.expand(len(f), 3).to(device),
                 "dirs": self.dirs[v, u].to(device), "rgb": (self.rgb[f, v, u].float() / 255).to(device),
-                "depth": self.depth[f, v, u].to(device), "z_max": self.z_max[v, u].to(device),
+                "depth": self.depth[f, v, u].to(device), "labels": self.labels[f, v, u].to(device),
+                "z_max": self.z_max[v, u].to(device),
                 "z_support": self.z_support[v, u].to(device)}
 
 
@@ -181,26 +183,117 @@ def static_twist_index(labels: torch.Tensor, object_ids: list[int]) -> torch.Ten
     return out
 
 
-def rest_frame_labels(labels: np.ndarray, robot: np.ndarray, depth: np.ndarray, depth_tol_m: float) -> np.ndarray:
+def anchor_labels(labels: torch.Tensor, twist_index: torch.Tensor) -> torch.Tensor:
+    """(F, H, W) labels keeping object k's (label k + 1) only in the frames that use frame 0's
+    pose twist (``twist_index`` (K, F) == 0): where its pose is exactly known."""
+    out = labels.clone()
+    for k in range(twist_index.shape[0]):
+        off = twist_index[k] != 0
+        out[off[:, None, None] & (labels == k + 1)] = 0
+    return out
+
+
+def rest_frame_labels(labels: np.ndarray, robot: np.ndarray, depth: np.ndarray, depth_tol_m: float,
+                      geometry: "MaskGeometry | None" = None, window: int = 8) -> np.ndarray:
     """Object masks for the frames where an object is at rest (the flow masks only cover it
-    while it moves): a frame without object k's mask takes the mask of k's nearest earlier
-    masked frame (before k's first motion: its first masked frame), since the object has not
-    moved since; pixels of the robot, of another object's mask, or whose depth differs from the
-    source frame's by more than ``depth_tol_m`` are left out.
+    while it moves): a frame without object k's mask takes a mask of k from a nearby masked
+    frame (the nearest earlier ones; before k's first motion: its first ones), since the object
+    has not moved since; pixels of the robot, of another object's mask, or whose depth differs
+    from the source's by more than ``depth_tol_m`` are left out.
+
+    Without ``geometry`` the source is the nearest masked frame and its pixels are copied as
+    they are. With it, the flow masks' stray pixels (points outside the object's box in its own
+    frame, e.g. another object's flow) are dropped, the source is the masked frame among the
+    ``window`` nearest with the most pixels left (the masks shrink as a poke slows down), and
+    its points are carried into the rest frame by the object's poses and projected there.
 
     labels (F, H, W) uint8 (object k = k + 1), robot (F, H, W) bool, depth (F, H, W) metres
     (0 = none) -> (F, H, W) uint8."""
     out = labels.copy()
+    F_, H, W = labels.shape
     for k in (int(x) for x in np.unique(labels) if x > 0):
-        has = (labels == k).reshape(len(labels), -1).any(1)
-        masked = np.flatnonzero(has)
-        for f in np.flatnonzero(~has):
-            before = masked[masked < f]
-            src = before[-1] if len(before) else masked[0]
-            d_f, d_s = depth[f], depth[src]
-            agree = (d_f <= 0) | (d_s <= 0) | (np.abs(d_f - d_s) <= depth_tol_m)
-            out[f][(labels[src] == k) & ~robot[f] & (out[f] == 0) & agree] = k
+        own = labels == k
+        if geometry is not None and k in geometry.boxes:
+            own = np.stack([geometry.inside_box(k, i, own[i], depth[i]) if own[i].any() else own[i] for i in range(F_)])
+            out[(labels == k) & ~own] = 0
+        area = own.reshape(F_, -1).sum(1)
+        masked = np.flatnonzero(area > 0)
+        if len(masked) == 0:
+            continue
+        for f in np.flatnonzero(area == 0):
+            near = masked[masked < f][-window:] if (masked < f).any() else masked[:window]
+            src = near[-1] if geometry is None else near[np.argmax(area[near])]
+            if geometry is None or k not in geometry.boxes:
+                mask, d_src = own[src], depth[src]
+            else:
+                mask, d_src = geometry.warp(k, src, f, own[src], depth[src])
+            d_f = depth[f]
+            agree = (d_f <= 0) | (d_src <= 0) | (np.abs(d_f - d_src) <= depth_tol_m)
+            out[f][mask & ~robot[f] & (out[f] == 0) & agree] = k
     return out
+
+
+def relabel(labels: torch.Tensor, object_ids: list[int]) -> torch.Tensor:
+    """(F, H, W) labels with object ``object_ids[i]`` (label id + 1) as i + 1, the rest 0."""
+    lut = torch.zeros(256, dtype=torch.uint8)
+    for i, k in enumerate(object_ids):
+        lut[k + 1] = i + 1
+    return lut[labels.long()]
+
+
+@dataclass
+class MaskGeometry:
+    """What ``rest_frame_labels`` needs to check mask pixels against an object's box and carry
+    them between frames: intrinsics K (3, 3), T_world_cam (4, 4), per label the object's poses
+    T_world_object (F, 4, 4) and its box (lo, hi) in its own frame (metres)."""
+
+    K: np.ndarray
+    T_world_cam: np.ndarray
+    T_world_object: dict
+    boxes: dict
+
+    def _points(self, mask: np.ndarray, depth: np.ndarray):
+        v, u = np.nonzero(mask & (depth > 0))
+        z = depth[v, u].astype(np.float64)
+        cam = np.stack([(u - self.K[0, 2]) / self.K[0, 0] * z, (v - self.K[1, 2]) / self.K[1, 1] * z, z], -1)
+        return v, u, cam @ self.T_world_cam[:3, :3].T + self.T_world_cam[:3, 3]
+
+    def inside_box(self, k: int, i: int, mask: np.ndarray, depth: np.ndarray) -> np.ndarray:
+        """(H, W) the pixels of ``mask`` whose points (depth of frame i) lie in object k's box;
+        pixels without depth are kept."""
+        v, u, x = self._points(mask, depth)
+        T = self.T_world_object[k][i]
+        xo = (x - T[:3, 3]) @ T[:3, :3]
+        lo, hi = (np.asarray(b) for b in self.boxes[k])
+        keep = mask & (depth <= 0)
+        ok = ((xo >= lo) & (xo <= hi)).all(1)
+        keep[v[ok], u[ok]] = True
+        return keep
+
+    def warp(self, k: int, src: int, dst: int, mask: np.ndarray, depth: np.ndarray):
+        """Object k's pixels ``mask`` of frame ``src`` (depth (H, W) metres) carried into frame
+        ``dst`` by the object's poses: ((H, W) mask, (H, W) their depth, 0 = none), the nearest
+        point per pixel, gaps of one pixel closed."""
+        from scipy import ndimage
+
+        H, W = mask.shape
+        _, _, x = self._points(mask, depth)
+        Ts, Td = self.T_world_object[k][src], self.T_world_object[k][dst]
+        M = Td @ np.linalg.inv(Ts)
+        xw = x @ M[:3, :3].T + M[:3, 3]
+        cam = (xw - self.T_world_cam[:3, 3]) @ self.T_world_cam[:3, :3]
+        z = cam[:, 2]
+        front = z > 1e-3
+        cam, z = cam[front], z[front]
+        u = np.rint(cam[:, 0] / z * self.K[0, 0] + self.K[0, 2]).astype(int)
+        v = np.rint(cam[:, 1] / z * self.K[1, 1] + self.K[1, 2]).astype(int)
+        on = (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        zbuf = np.full((H, W), np.inf)
+        np.minimum.at(zbuf, (v[on], u[on]), z[on])
+        closed = ndimage.grey_erosion(zbuf, size=(3, 3))  # the nearest depth around each pixel
+        zbuf = np.where(np.isfinite(zbuf), zbuf, closed)
+        out = np.isfinite(zbuf)
+        return out, np.where(out, zbuf, 0.0)
 
 
 class RowwiseAdam:
@@ -304,14 +397,40 @@ def training_losses(scene: DecomposedScene, out: dict, batch: dict, p, phase: st
             eik = eik + ((g.norm(dim=-1) - 1) ** 2).mean()
     losses["eikonal"] = eik
     losses["sparsity"] = sparsity
+    losses["surface"] = (surface_loss(scene, batch, w.surface_truncation_m) * units
+                         if w.surface > 0 and phase != "background" else eik.new_zeros(()))
     if phase == "joint" and scene.pose_twists.requires_grad and scene.pose_twists.shape[1] > 1:
         xi = scene.frame_twists()
         losses["pose_smoothness"] = (xi[:, 1:] - xi[:, :-1]).abs().sum(-1).mean()
     else:
         losses["pose_smoothness"] = out["rgb"].new_zeros(())
     losses["total"] = (w.colour * losses["colour"] + w.depth * losses["depth"] + w.eikonal * losses["eikonal"]
-                       + w.sparsity * losses["sparsity"] + w.pose_smoothness * losses["pose_smoothness"])
+                       + w.sparsity * losses["sparsity"] + w.pose_smoothness * losses["pose_smoothness"]
+                       + w.surface * losses["surface"])
     return losses
+
+
+def surface_loss(scene: DecomposedScene, batch: dict, truncation_m: float) -> torch.Tensor:
+    """Mean truncated |SDF| (metres) of object k at the measured surface points of the batch's
+    rays labelled k (valid depth only), mapped into k's frame by its pose at the ray's frame:
+    min(|d(T_world_object^-1 x)|, truncation). Points outside the object's box and rays
+    without depth do not count; 0 when no ray qualifies."""
+    z, lab = batch["depth"], batch["labels"]
+    total, count = z.new_zeros(()), 0
+    for k, obj in enumerate(scene.objects):
+        sel = ((lab == k + 1) & (z > 0)).nonzero()[:, 0]
+        if len(sel) == 0:
+            continue
+        x = batch["origins"][sel] + batch["dirs"][sel] * z[sel, None]  # dirs: camera-z component 1
+        T = scene.object_poses(batch["frames"][sel])[k]  # (n, 4, 4)
+        xo = torch.einsum("nji,nj->ni", T[:, :3, :3], x - T[:, :3, 3])  # R^T (x - p)
+        inside = ((xo >= obj.lo) & (xo <= obj.hi)).all(-1)
+        if not bool(inside.any()):
+            continue
+        d = obj.sdf(xo[inside])
+        total = total + d.abs().clamp_max(truncation_m).sum()
+        count += int(inside.sum())
+    return total / max(count, 1)
 
 
 def train(scene: DecomposedScene, data: TrainingData, p, device, progress, log) -> dict:
@@ -321,9 +440,15 @@ def train(scene: DecomposedScene, data: TrainingData, p, device, progress, log) 
     if p.sampling not in ("foreground", "uniform"):
         raise ValueError(f"reconstruct.sampling must be 'foreground' or 'uniform', got {p.sampling!r} (modes: {MODES})")
     sched = p.schedule
+    if sched.object_phase_frames not in ("all", "anchor"):
+        raise ValueError(f"reconstruct.schedule.object_phase_frames must be 'all' or 'anchor', got {sched.object_phase_frames!r}")
     sampler = RaySampler(data.labels.numpy(), data.robot.numpy(), p.object_fraction, p.seed, p.frames_per_batch)
+    object_sampler = sampler
+    if sched.object_phase_frames == "anchor" and sched.object_iterations > 0:
+        object_sampler = RaySampler(anchor_labels(data.labels, scene.twist_index.cpu()).numpy(), data.robot.numpy(),
+                                    p.object_fraction, p.seed, p.frames_per_batch)
     gen = torch.Generator().manual_seed(p.seed)
-    history: dict[str, list] = {k: [] for k in ("total", "colour", "depth", "eikonal", "sparsity", "pose_smoothness", "phase")}
+    history: dict[str, list] = {k: [] for k in ("total", "colour", "depth", "eikonal", "sparsity", "pose_smoothness", "surface", "phase")}
     phases = [("background", sched.background_iterations, "background"),
               ("objects", sched.object_iterations, "objects"),
               ("joint", sched.joint_iterations, p.sampling)]
@@ -366,13 +491,17 @@ def train(scene: DecomposedScene, data: TrainingData, p, device, progress, log) 
             decay = sched.lr_decay ** min(frac, 1.0)
             for g in opt.param_groups:
                 g["lr"] = g["base_lr"] * decay
-            f, v, u = sampler.unravel(sampler.draw(mode, p.rays_per_batch))
+            rays = object_sampler if phase == "objects" else sampler
+            f, v, u = rays.unravel(rays.draw(mode, p.rays_per_batch))
             batch = data.batch(f, v, u, device)
             out = scene.render(batch["origins"], batch["dirs"], batch["frames"], p.samples, depth_hint=batch["depth"],
                                generator=gen, with_objects=phase != "background")
             losses = training_losses(scene, out, batch, p, phase, gen)
             opt.zero_grad(set_to_none=True)
             losses["total"].backward()
+            if poses_on and frac < sched.joint_pose_warmup:
+                for prm in (x for obj in scene.objects for x in obj.parameters()):
+                    prm.grad = None  # Adam leaves parameters without a gradient as they are
             opt.step()
             if pose_opt is not None and scene.pose_twists.requires_grad:
                 pose_opt.step(pose_lr * decay)
@@ -567,7 +696,7 @@ def plot_losses(history: dict, path: Path) -> None:
 
     fig, ax = plt.subplots(figsize=(8, 4.5))
     x = np.arange(len(history["total"]))
-    for k in ("total", "colour", "depth", "eikonal", "sparsity", "pose_smoothness"):
+    for k in ("total", "colour", "depth", "eikonal", "sparsity", "pose_smoothness", "surface"):
         y = np.asarray(history[k], dtype=float)
         if (y > 0).any():
             win = max(1, len(y) // 100)
