@@ -41,6 +41,16 @@ def run_variant(store: Path, variant: str, extra: list[str]) -> dict[str, str]:
     return run_versions(poke("run", "evaluate", "-c", f"configs/ablations/{variant}.yaml", "--store", str(store), *extra))
 
 
+def cached_versions(store: Path, variant: str, extra: list[str]) -> dict[str, str] | None:
+    """The variant's stage -> version if every stage up to ``evaluate`` is up to date (from
+    `poke status`, which runs nothing), else None."""
+    out = poke("status", "evaluate", "-c", f"configs/ablations/{variant}.yaml", "--store", str(store), *extra)
+    rows = [l.split() for l in out.splitlines() if l.startswith("  ") and len(l.split()) >= 3]
+    if not rows or any(r[1] != "up-to-date" for r in rows):
+        return None
+    return {r[0]: r[2] for r in rows}
+
+
 def mesh_figure(store: Path, versions: dict[str, dict[str, str]], name: str, path: Path) -> None:
     """The variants' meshes of the object called ``name`` side by side, each in its first-frame pose."""
     import json
@@ -77,11 +87,14 @@ def main() -> int:
     args, extra = ap.parse_known_args()
     args.out.mkdir(parents=True, exist_ok=True)
     stamp = args.out / f".ablation_{args.object}.versions"
-    # after a first complete run the variants are expected to be up to date: check them all
-    # at once (a cached variant costs only its key check); otherwise one at a time, since
-    # each would train a reconstruction on the same CPU (the engine's locks keep either safe)
-    with ThreadPoolExecutor(len(VARIANTS) if stamp.exists() else 1) as pool:
-        versions = dict(zip(VARIANTS, pool.map(lambda v: run_variant(args.store, v, extra), VARIANTS)))
+    # check every variant at once (`poke status` runs nothing), then train the stale ones one
+    # at a time: several reconstructions at once on the same CPU thrash (five took ~30x longer)
+    with ThreadPoolExecutor(len(VARIANTS)) as pool:
+        versions = dict(zip(VARIANTS, pool.map(lambda v: cached_versions(args.store, v, extra), VARIANTS)))
+    for variant in VARIANTS:
+        if versions[variant] is None:
+            print(f"ablation: running {variant}", flush=True)
+            versions[variant] = run_variant(args.store, variant, extra)
     table_md, figure = args.out / "ablation.md", args.out / f"ablation_{args.object}.png"
     key = repr(sorted((k, v["reconstruct"], v["mesh"], v["evaluate"]) for k, v in versions.items()))
     if table_md.exists() and figure.exists() and stamp.exists() and stamp.read_text() == key:
