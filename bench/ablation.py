@@ -42,11 +42,12 @@ def run_variant(store: Path, variant: str, extra: list[str]) -> dict[str, str]:
 
 
 def cached_versions(store: Path, variant: str, extra: list[str]) -> dict[str, str] | None:
-    """The variant's stage -> version if every stage up to ``evaluate`` is up to date (from
-    `poke status`, which runs nothing), else None."""
+    """The variant's stage -> version if no stage up to ``evaluate`` would run (each is up to
+    date, or cached: a stored version matches its key), from `poke status`, which runs
+    nothing; else None."""
     out = poke("status", "evaluate", "-c", f"configs/ablations/{variant}.yaml", "--store", str(store), *extra)
     rows = [l.split() for l in out.splitlines() if l.startswith("  ") and len(l.split()) >= 3]
-    if not rows or any(r[1] != "up-to-date" for r in rows):
+    if not rows or any(r[1] not in ("up-to-date", "cached") for r in rows):
         return None
     return {r[0]: r[2] for r in rows}
 
