@@ -128,7 +128,7 @@ class ReconstructParams:
     # after dropping its pixels outside the object's box, carried over by the initial poses;
     # "nearest": the nearest masked frame's mask copied as it is
     # (warped: the training labels' IoU with the true masks over all kept frames rose from
-    # 0.45 / 0.37 / 0.66 to 0.87 / 0.85 / 0.83 (box / duck / cat), but the box's pose error grew
+    # 0.45 / 0.37 / 0.66 to 0.87 / 0.85 / 0.82 (box / duck / cat), but the box's pose error grew
     # 4.95 -> 5.66 deg: the default stays "nearest")
     rest_mask_source: str = "nearest"
     rest_mask_window: int = 8

@@ -252,22 +252,25 @@ class MaskGeometry:
     T_world_object: dict
     boxes: dict
 
-    def _points(self, mask: np.ndarray, depth: np.ndarray):
-        v, u = np.nonzero(mask & (depth > 0))
-        z = depth[v, u].astype(np.float64)
-        cam = np.stack([(u - self.K[0, 2]) / self.K[0, 0] * z, (v - self.K[1, 2]) / self.K[1, 1] * z, z], -1)
-        return v, u, cam @ self.T_world_cam[:3, :3].T + self.T_world_cam[:3, 3]
+    def _world_points(self, mask: np.ndarray, depth: np.ndarray):
+        """World points (N, 3) of the pixels of ``mask`` with depth, and their (u, v) (N, 2)."""
+        from stages.camera import PinholeCamera
+        from stages.geometry import transform_points
+
+        cam, uv = PinholeCamera(self.K, mask.shape[1], mask.shape[0]).backproject(depth, mask)
+        return transform_points(self.T_world_cam, cam), uv
 
     def inside_box(self, k: int, i: int, mask: np.ndarray, depth: np.ndarray) -> np.ndarray:
         """(H, W) the pixels of ``mask`` whose points (depth of frame i) lie in object k's box;
         pixels without depth are kept."""
-        v, u, x = self._points(mask, depth)
-        T = self.T_world_object[k][i]
-        xo = (x - T[:3, 3]) @ T[:3, :3]
+        from stages.geometry import invert, transform_points
+
+        x, uv = self._world_points(mask, depth)
+        xo = transform_points(invert(self.T_world_object[k][i]), x)
         lo, hi = (np.asarray(b) for b in self.boxes[k])
-        keep = mask & (depth <= 0)
+        keep = mask & ~(depth > 0)
         ok = ((xo >= lo) & (xo <= hi)).all(1)
-        keep[v[ok], u[ok]] = True
+        keep[uv[ok, 1], uv[ok, 0]] = True
         return keep
 
     def warp(self, k: int, src: int, dst: int, mask: np.ndarray, depth: np.ndarray):
@@ -276,17 +279,16 @@ class MaskGeometry:
         point per pixel, gaps of one pixel closed."""
         from scipy import ndimage
 
+        from stages.camera import PinholeCamera
+        from stages.geometry import invert, transform_points
+
         H, W = mask.shape
-        _, _, x = self._points(mask, depth)
-        Ts, Td = self.T_world_object[k][src], self.T_world_object[k][dst]
-        M = Td @ np.linalg.inv(Ts)
-        xw = x @ M[:3, :3].T + M[:3, 3]
-        cam = (xw - self.T_world_cam[:3, 3]) @ self.T_world_cam[:3, :3]
+        x, _ = self._world_points(mask, depth)
+        M = self.T_world_object[k][dst] @ invert(self.T_world_object[k][src])
+        cam = transform_points(invert(self.T_world_cam), transform_points(M, x))
+        cam = cam[cam[:, 2] > 1e-3]
         z = cam[:, 2]
-        front = z > 1e-3
-        cam, z = cam[front], z[front]
-        u = np.rint(cam[:, 0] / z * self.K[0, 0] + self.K[0, 2]).astype(int)
-        v = np.rint(cam[:, 1] / z * self.K[1, 1] + self.K[1, 2]).astype(int)
+        u, v = np.rint(PinholeCamera(self.K, W, H).project(cam)).astype(int).T
         on = (u >= 0) & (u < W) & (v >= 0) & (v < H)
         zbuf = np.full((H, W), np.inf)
         np.minimum.at(zbuf, (v[on], u[on]), z[on])
