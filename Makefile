@@ -21,8 +21,7 @@ test: setup
 test-fast: setup
 	$(BIN)/python -m pytest -m "not slow"
 
-# The main job on the embedded default config. Until the `evaluate` stage exists it runs
-# whatever DAG there is, and says so.
+# The main job on the embedded default config: the whole DAG up to `evaluate`, then its table.
 reconstruct: setup
 	$(POKE) run evaluate $(ARGS) && cat "$$($(POKE) show evaluate --path)"/tables/reconstruction.md
 

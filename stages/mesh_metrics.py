@@ -19,16 +19,70 @@ FSCORE_THRESHOLD_M = 0.01
 
 
 def sample_surface(mesh: trimesh.Trimesh, count: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """Points drawn uniformly by area on the surface of `mesh`, with the normal of the face
-    each one lies on.
+    """Points drawn uniformly by area on the outer surface of `mesh`, with the normal of the
+    face each one lies on.
+
+    A model made of overlapping closed parts (a convex decomposition such as pybullet's VHACD
+    teddy) has faces inside other parts; nothing can see or reconstruct them, so samples that
+    fall strictly inside another closed part are drawn again (`inside_other_closed_part`).
+    A mesh of one part, or of open parts, is sampled as it is.
 
     Returns points (count, 3) in the mesh's units and unit normals (count, 3). The same seed
     gives the same samples.
     """
     if len(mesh.faces) == 0 or mesh.area <= 0:
         raise ValueError(f"cannot sample the surface of a mesh with {len(mesh.faces)} faces and area {mesh.area}")
-    points, face_index = trimesh.sample.sample_surface(mesh, count, seed=seed)
-    return np.asarray(points, dtype=np.float64), np.asarray(mesh.face_normals[face_index], dtype=np.float64)
+    parts, part_of_face = closed_parts(mesh)
+    if len(parts) < 2:
+        points, face_index = trimesh.sample.sample_surface(mesh, count, seed=seed)
+        return np.asarray(points, dtype=np.float64), np.asarray(mesh.face_normals[face_index], dtype=np.float64)
+    merged = trimesh.Trimesh(mesh.vertices, mesh.faces)  # the face order closed_parts refers to
+    rng = np.random.default_rng(seed)
+    points_kept, normals_kept, total = [], [], 0
+    while total < count:
+        points, face_index = trimesh.sample.sample_surface(merged, 2 * count, seed=int(rng.integers(2**31)))
+        outer = ~inside_other_closed_part(points, part_of_face[face_index], parts)
+        points_kept.append(points[outer])
+        normals_kept.append(merged.face_normals[face_index[outer]])
+        total += int(outer.sum())
+    return (np.concatenate(points_kept)[:count].astype(np.float64),
+            np.concatenate(normals_kept)[:count].astype(np.float64))
+
+
+def closed_parts(mesh: trimesh.Trimesh) -> tuple[list[trimesh.Trimesh], np.ndarray]:
+    """The watertight connected parts of `mesh` (vertices merged first), and for each face of
+    the merged mesh the index of its part in that list (-1: the face is on an open part)."""
+    merged = trimesh.Trimesh(mesh.vertices, mesh.faces)
+    labels = trimesh.graph.connected_component_labels(merged.face_adjacency, node_count=len(merged.faces))
+    part_of_face = np.full(len(merged.faces), -1)
+    parts: list[trimesh.Trimesh] = []
+    for label in np.unique(labels):
+        faces = np.flatnonzero(labels == label)
+        part = trimesh.Trimesh(merged.vertices, merged.faces[faces])
+        if part.is_watertight:
+            part_of_face[faces] = len(parts)
+            parts.append(part)
+    return parts, part_of_face
+
+
+def inside_other_closed_part(points: np.ndarray, own_part: np.ndarray, parts: list[trimesh.Trimesh],
+                             margin_m: float = 1e-4) -> np.ndarray:
+    """Whether each surface point (N, 3, metres) lies more than `margin_m` inside a closed part
+    other than its own.
+
+    own_part (N,): the index in `parts` of the part each point was drawn on (-1: an open part).
+    The margin keeps faces that two parts share (coplanar sides) on the surface. Signed
+    distances by open3d's ray casting. Returns a bool array (N,).
+    """
+    inside = np.zeros(len(points), dtype=bool)
+    for index, part in enumerate(parts):
+        others = np.flatnonzero(own_part != index)
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(o3d.core.Tensor(np.asarray(part.vertices, dtype=np.float32)),
+                            o3d.core.Tensor(np.asarray(part.faces, dtype=np.uint32)))
+        signed = scene.compute_signed_distance(o3d.core.Tensor(points[others].astype(np.float32))).numpy()
+        inside[others[signed < -margin_m]] = True
+    return inside
 
 
 def voxel_downsample(points: np.ndarray, voxel_m: float) -> np.ndarray:

@@ -219,3 +219,49 @@ def test_save_mesh_keeps_vertex_colours(tmp_path):
     assert np.array_equal(ply.visual.vertex_colors[:, :3], mesh.visual.vertex_colors[:, :3])
     glb = trimesh.load(tmp_path / "mesh" / "object.glb", force="mesh", process=False)
     assert len(glb.faces) == len(mesh.faces)
+
+
+def two_overlapping_boxes() -> tuple[trimesh.Trimesh, trimesh.Trimesh]:
+    """Two closed 12 x 10 x 10 cm boxes overlapping by 4 cm along x (one mesh, like a convex
+    decomposition), and the single 20 x 10 x 10 cm box that is their outer surface."""
+    left = trimesh.creation.box(extents=[0.12, 0.1, 0.1])
+    left.apply_translation([-0.04, 0.0, 0.0])
+    right = trimesh.creation.box(extents=[0.12, 0.1, 0.1])
+    right.apply_translation([0.04, 0.0, 0.0])
+    return trimesh.util.concatenate([left, right]), trimesh.creation.box(extents=[0.2, 0.1, 0.1])
+
+
+def test_sample_surface_skips_faces_inside_other_closed_parts():
+    # a 12 x 10 x 10 cm box and a 12 x 8 x 8 cm one overlapping it by 4 cm along x
+    big = trimesh.creation.box(extents=[0.12, 0.1, 0.1])
+    big.apply_translation([-0.04, 0.0, 0.0])
+    thin = trimesh.creation.box(extents=[0.12, 0.08, 0.08])
+    thin.apply_translation([0.04, 0.0, 0.0])
+    parts = trimesh.util.concatenate([big, thin])
+    points, normals = sample_surface(parts, 20_000, seed=5)
+    assert points.shape == normals.shape == (20_000, 3)
+    x, side = points[:, 0], np.abs(points[:, 1:]).max(axis=1)
+    # no sample on the faces hidden inside the other box: the thin box's end at x = -2 cm, its
+    # sides within the big box, and the middle of the big box's end at x = +2 cm
+    assert not (np.isclose(x, -0.02) | ((x < 0.0199) & np.isclose(side, 0.04)) | (np.isclose(x, 0.02) & (side < 0.0399))).any()
+    # the outer area is evenly covered: the big box's far end (1e-2 m²) has its share of
+    # the outer area (0.068 - 0.0064 + 4 * 0.0064 + 0.0064 = 0.0936 m²)
+    assert abs(np.isclose(x, -0.1).mean() - 0.01 / 0.0936) < 0.01
+    again, _ = sample_surface(parts, 20_000, seed=5)
+    assert np.array_equal(points, again)
+
+
+def test_mesh_metrics_score_a_convex_decomposition_like_its_outer_surface():
+    parts, union = two_overlapping_boxes()
+    m = mesh_metrics(union, parts, seed=2)
+    itself = mesh_metrics(union, union, seed=2)
+    # as good as the union against itself (the sampling floor), even where the two parts'
+    # side faces are coplanar (there both are kept, so that strip is sampled twice)
+    assert m["fscore"] > 0.999 and m["chamfer"] < 1.1 * itself["chamfer"]
+    assert m["normal_consistency"] > itself["normal_consistency"] - 0.005
+    # an open part occludes nothing: a sheet through the box's middle stays part of the surface
+    sheet = trimesh.Trimesh([[0, -0.05, -0.05], [0, 0.05, -0.05], [0, 0.05, 0.05], [0, -0.05, 0.05]],
+                            [[0, 1, 2], [0, 2, 3]])
+    with_sheet = trimesh.util.concatenate([union, sheet])
+    points, _ = sample_surface(with_sheet, 20_000, seed=1)
+    assert abs(np.mean(np.abs(points[:, 0]) < 1e-9) - 0.01 / 0.11) < 0.01
