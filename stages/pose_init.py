@@ -6,13 +6,18 @@ Kabsch), refined by ICP (open3d) of the object's point model (the masked points 
 so far, in the object frame) against its points in the next frame; the steps are chained
 into a track of ``T_world_object``. The object frame at the first frame:
 the centroid of the first mask's points, axes aligned with the world.
+
+Then each rest segment after the first is re-registered against the object's points from its
+first rest segment (``stages.rest_registration``, ``pose_init.rest_registration``): the chain
+drifts during fast pushes, and a resting object is seen whole and sharp.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from pipeline import Stage
+from stages.rest_registration import RestRegistrationParams
 
 
 @dataclass
@@ -25,6 +30,8 @@ class PoseInitParams:
     model_voxel_m: float = 0.003  # the object's point model for frame-to-model ICP
     icp_point_to_plane: bool = True
     max_icp_slide_m: float = 0.003  # ICP moving the flow's points this much more is not trusted
+    table_clearance_m: float = 0.004  # scene points this close to the table plane are the table
+    rest_registration: RestRegistrationParams = field(default_factory=RestRegistrationParams)
 
 
 def run(ctx) -> None:
@@ -37,7 +44,8 @@ def run(ctx) -> None:
     from stages.flow import load_flow
     from stages.geometry import make_transform, rotation_angle, transform_points
     from stages.recording import Recording
-    from stages.registration import icp, ransac_rigid, scene_flow_correspondences
+    from stages.registration import icp, ransac_rigid, scene_flow_correspondences, voxel_merge
+    from stages.rest_registration import register_rest_segments
 
     p: PoseInitParams = ctx.params.pose_init
     rec = Recording(ctx.inputs["recording"])
@@ -51,6 +59,9 @@ def run(ctx) -> None:
     objects = sorted({int(v) - 1 for m in label_of.values() for v in np.unique(m) if v > 0})
     if not objects:
         raise ValueError(f"no object has a mask in {masks_dir}: nothing moved when poked")
+    plane = json.loads((ctx.inputs["proposals"] / "plane.json").read_text())
+    normal, offset = np.asarray(plane["normal"], dtype=np.float64), float(plane["offset"])
+    robot_dir = ctx.inputs["robot_masks"]
     depth = {}
 
     def depth_of(t):
@@ -58,13 +69,23 @@ def run(ctx) -> None:
             depth[t] = rec.frame(t).depth.astype(np.float64)
         return depth[t]
 
+    def robot_mask(t):
+        return iio.imread(robot_dir / f"{t:06d}.png") > 0
+
+    def above_table(points_w):
+        return points_w[points_w @ normal + offset > p.table_clearance_m]
+
+    def scene_points(t):
+        """World points of frame t off the table and off the robot, (M, 3)."""
+        return above_table(transform_points(T_wc, cam.backproject(depth_of(t), ~robot_mask(t))[0]))
+
     tracks, stats = {}, {}
     for obj in objects:
         first = next(t for t in kept if (label_of[t] == obj + 1).any())
         pts0, _ = cam.backproject(depth_of(first), label_of[first] == obj + 1)
         centroid = transform_points(T_wc, pts0).mean(axis=0)
         T = make_transform(None, centroid)
-        model = _voxel_merge(np.zeros((0, 3)), transform_points(T_wc, pts0) - centroid, p.model_voxel_m)
+        model = voxel_merge(np.zeros((0, 3)), transform_points(T_wc, pts0) - centroid, p.model_voxel_m)
         poses = {t: None for t in range(n)}
         for t in range(first):
             poses[t] = T.copy()
@@ -100,9 +121,21 @@ def run(ctx) -> None:
             T = dT @ T
             steps += 1
             if target_mask is not None and (target_mask == obj + 1).sum() > 50:
-                model = _voxel_merge(model, transform_points(np.linalg.inv(T), tgt_w), p.model_voxel_m)
-        tracks[obj] = [poses[t] for t in range(n)]
+                model = voxel_merge(model, transform_points(np.linalg.inv(T), tgt_w), p.model_voxel_m)
+        tracks[obj] = np.array([poses[t] for t in range(n)])
         stats[str(obj)] = {"first_frame": first, "steps": steps, "rejected_steps": rejected}
+        if p.rest_registration.enabled:
+            # the object's points at its first pose: the fullest mask among the kept frames there
+            at_first = [t for t in kept if np.array_equal(tracks[obj][t], tracks[obj][first])]
+            t_model = max(at_first, key=lambda t: int((label_of[t] == obj + 1).sum()))
+            seen = label_of[t_model] == obj + 1
+            model_w = above_table(transform_points(T_wc, cam.backproject(depth_of(t_model), seen & ~robot_mask(t_model))[0]))
+            result = register_rest_segments(tracks[obj], kept, transform_points(np.linalg.inv(tracks[obj][t_model]), model_w),
+                                            scene_points, p.rest_registration)
+            tracks[obj] = result.track
+            stats[str(obj)]["rest_segments"] = [r.as_dict() for r in result.segments]
+            ctx.log.info("object %s: rest segments %s", obj, ", ".join(
+                f"{r.first}-{r.last} {r.outcome} ({r.rotation_deg:.1f} deg)" for r in result.segments) or "none")
     from stages.pose_tracks import write_pose_tracks
 
     write_pose_tracks(ctx.outputs["poses"], tracks, rec.stamps_ns(),
@@ -110,21 +143,12 @@ def run(ctx) -> None:
     ctx.metrics["objects"] = stats
 
 
-def _voxel_merge(model, points, voxel: float):
-    """``model`` (N, 3) plus ``points`` (M, 3), one point per ``voxel`` cube (the newest kept)."""
-    import numpy as np
-
-    allp = np.vstack([points, model]) if len(model) else np.asarray(points)
-    keys = np.floor(allp / voxel).astype(np.int64)
-    _, first = np.unique(keys, axis=0, return_index=True)
-    return allp[np.sort(first)]
-
-
 STAGE = Stage(
     name="pose_init",
     run=run,
-    inputs={"recording": "poke.recording", "flow": "flow.flow", "masks": "masks.masks", "frames": "frames.frames"},
+    inputs={"recording": "poke.recording", "flow": "flow.flow", "masks": "masks.masks", "frames": "frames.frames",
+            "robot_masks": "robot_masks.masks", "proposals": "proposals.proposals"},
     params={"pose_init": PoseInitParams},
     outputs={"poses": "poses"},
-    description="initial object pose tracks: scene flow + RANSAC least squares + ICP, chained (JSON and TUM)",
+    description="initial object pose tracks: scene flow + RANSAC least squares + ICP, chained; rest segments re-registered (JSON and TUM)",
 )

@@ -49,15 +49,18 @@ def ransac_rigid(src: np.ndarray, dst: np.ndarray, threshold: float, iterations:
 
 
 def icp(source: np.ndarray, target: np.ndarray, init: np.ndarray, max_distance: float,
-        point_to_plane: bool = True, iterations: int = 50) -> tuple[np.ndarray, float, float]:
+        point_to_plane: bool = True, iterations: int = 50,
+        normal_radius: float | None = None) -> tuple[np.ndarray, float, float]:
     """ICP (open3d) aligning ``source`` (N, 3) to ``target`` (M, 3) from ``init`` (4, 4).
-    Returns (T, fitness, inlier RMSE in metres)."""
+    Point-to-plane uses the target's normals, fitted within ``normal_radius`` (metres;
+    default 3 x max_distance). Returns (T, fitness, inlier RMSE in metres)."""
     import open3d as o3d
 
     src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(source, float)))
     tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(target, float)))
     if point_to_plane and len(target) >= 10:
-        tgt.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=max_distance * 3, max_nn=30))
+        radius = max_distance * 3 if normal_radius is None else normal_radius
+        tgt.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=30))
         method = o3d.pipelines.registration.TransformationEstimationPointToPlane()
     else:
         method = o3d.pipelines.registration.TransformationEstimationPointToPoint()
@@ -86,3 +89,11 @@ def scene_flow_correspondences(
     pa = camera.backproject_pixels(np.stack([u[ok], v[ok]], 1), za[ok])
     pb = camera.backproject_pixels(np.stack([ub[ok], vb[ok]], 1), zb[ok])
     return pa, pb
+
+
+def voxel_merge(model: np.ndarray, points: np.ndarray, voxel: float) -> np.ndarray:
+    """``model`` (N, 3) plus ``points`` (M, 3), one point per ``voxel`` cube (the newest kept)."""
+    allp = np.vstack([points, model]) if len(model) else np.asarray(points)
+    keys = np.floor(allp / voxel).astype(np.int64)
+    _, first = np.unique(keys, axis=0, return_index=True)
+    return allp[np.sort(first)]

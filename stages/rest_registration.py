@@ -1,0 +1,157 @@
+"""Re-registration of resting objects.
+
+A chained track (``pose_init``) drifts during each push: fast motion blurs the flow, and the
+steps undershoot the rotation. While an object rests, though, the camera sees it still and
+whole. So each rest segment after the first is registered by ICP: the object's points from the
+first rest segment (where the track is exact by construction) against the scene points around
+the object's predicted place, from the previous segment's correction onwards. Each registered
+segment's points join the model. The corrections are object-frame transforms ``D``
+(``T_world_object_new = T_world_object @ D``), constant over a rest segment and interpolated
+over the motion between two segments.
+
+Units: metres and radians; transforms (4, 4).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from stages.geometry import invert, matrix_to_rotvec, rotation_angle, rotvec_to_matrix, transform_points
+from stages.registration import icp, voxel_merge
+
+
+@dataclass
+class RestRegistrationParams:
+    enabled: bool = True
+    min_frames: int = 5  # kept frames at one pose that make a rest segment
+    crop_m: float = 0.015  # scene points this close to the predicted model are the target
+    min_points: int = 800  # fewer target points: the segment keeps its correction from before
+    min_fitness: float = 0.4  # ICP inlier fraction (at crop_m / 4) below which the result is dropped
+    max_rotation_deg: float = 15.0  # a larger correction is not trusted
+    max_shift_m: float = 0.01  # ICP moving the model's centroid more keeps only its rotation
+    model_voxel_m: float = 0.003
+    normal_radius_m: float = 0.01  # the target's normals for point-to-plane ICP
+
+
+@dataclass
+class SegmentResult:
+    """What happened to one rest segment: its first and last frame, the target size, ICP's
+    fitness, the correction's rotation (degrees) and centroid shift (m), and the outcome."""
+
+    first: int
+    last: int
+    target_points: int
+    fitness: float = 0.0
+    rotation_deg: float = 0.0
+    shift_m: float = 0.0
+    outcome: str = "registered"  # registered | rotation only | too few points | poor fit | too large
+
+    def as_dict(self) -> dict:
+        return {"frames": [self.first, self.last], "target_points": self.target_points,
+                "fitness": round(self.fitness, 3), "rotation_deg": round(self.rotation_deg, 2),
+                "shift_cm": round(self.shift_m * 100, 2), "outcome": self.outcome}
+
+
+@dataclass
+class RestRegistration:
+    """Corrected track (n, 4, 4) and the per-segment results."""
+
+    track: np.ndarray
+    segments: list[SegmentResult] = field(default_factory=list)
+
+
+def rest_segments(track: np.ndarray, kept: list[int], min_frames: int) -> list[list[int]]:
+    """Runs of consecutive kept frames at one pose in ``track`` (n, 4, 4), at least
+    ``min_frames`` long, in time order."""
+    runs, current = [], [kept[0]]
+    for a, b in zip(kept, kept[1:]):
+        if np.array_equal(track[a], track[b]):
+            current.append(b)
+        else:
+            runs.append(current)
+            current = [b]
+    runs.append(current)
+    return [r for r in runs if len(r) >= min_frames]
+
+
+def register_rest_segments(track: np.ndarray, kept: list[int], model_object: np.ndarray,
+                           scene_points: Callable[[int], np.ndarray], p: RestRegistrationParams) -> RestRegistration:
+    """Register every rest segment after the first one of ``track`` (n, 4, 4, T_world_object).
+
+    model_object (N, 3): the object's points in its own frame, seen at the first segment's
+    pose. scene_points(t) -> (M, 3): world points of frame t that may be the object (robot and
+    table removed). Each segment is registered at its middle frame.
+    """
+    track = np.asarray(track, dtype=np.float64)
+    segments = rest_segments(track, kept, p.min_frames)
+    model = np.asarray(model_object, dtype=np.float64)
+    D = np.eye(4)
+    C_world = np.eye(4)
+    keys = [(segments[0][0], segments[0][-1], np.eye(4))] if segments else []
+    results = []
+    for seg in segments[1:]:
+        t = seg[len(seg) // 2]
+        guess = C_world @ track[t]
+        model_w = transform_points(guess, model)
+        points = scene_points(t)
+        near = cKDTree(model_w).query(points, distance_upper_bound=p.crop_m)[0] < p.crop_m if len(points) else np.zeros(0, bool)
+        target = points[near]
+        res = SegmentResult(seg[0], seg[-1], len(target))
+        if len(target) < p.min_points:
+            res.outcome = "too few points"
+        else:
+            C = np.eye(4)
+            for radius in (p.crop_m, p.crop_m / 2, p.crop_m / 4):
+                C, res.fitness, _ = icp(model_w, target, C, radius, point_to_plane=True, normal_radius=p.normal_radius_m)
+            centroid = model_w.mean(axis=0)
+            res.rotation_deg = float(np.degrees(rotation_angle(C[:3, :3])))
+            res.shift_m = float(np.linalg.norm(C[:3, :3] @ centroid + C[:3, 3] - centroid))
+            if res.fitness < p.min_fitness:
+                res.outcome = "poor fit"
+            elif res.rotation_deg > p.max_rotation_deg:
+                res.outcome = "too large"
+            else:
+                if res.shift_m > p.max_shift_m:
+                    # point-to-plane ICP slides along flat faces (a box seen on its top and long
+                    # side has no constraint along its length): keep the rotation, about the centroid
+                    C = C.copy()
+                    C[:3, 3] = centroid - C[:3, :3] @ centroid
+                    res.outcome = "rotation only"
+                D = invert(track[t]) @ C @ guess
+                C_world = C @ C_world
+                registered = transform_points(C, model_w)
+                close = cKDTree(registered).query(target)[0] < p.crop_m / 4
+                model = voxel_merge(model, transform_points(invert(track[t] @ D), target[close]), p.model_voxel_m)
+        keys.append((seg[0], seg[-1], D.copy()))
+        results.append(res)
+    return RestRegistration(apply_corrections(track, keys), results)
+
+
+def apply_corrections(track: np.ndarray, keys: list[tuple[int, int, np.ndarray]]) -> np.ndarray:
+    """``track`` (n, 4, 4) with object-frame corrections: keys = (first frame, last frame, D)
+    per rest segment in time order. D holds over its segment and after the last one,
+    identity before the first; between two segments the rotation is interpolated along the
+    geodesic and the translation linearly, by frame index."""
+    out = np.array(track, dtype=np.float64, copy=True)
+    if not keys:
+        return out
+    for t in range(len(out)):
+        before = [k for k in keys if k[0] <= t]
+        if not before:
+            continue
+        a0, b0, D0 = before[-1]
+        after = [k for k in keys if k[0] > t]
+        if t <= b0 or not after:
+            D = D0
+        else:
+            a1, _, D1 = after[0]
+            alpha = (t - b0) / (a1 - b0)
+            D = np.eye(4)
+            D[:3, :3] = D0[:3, :3] @ rotvec_to_matrix(alpha * matrix_to_rotvec(D0[:3, :3].T @ D1[:3, :3]))
+            D[:3, 3] = (1 - alpha) * D0[:3, 3] + alpha * D1[:3, 3]
+        out[t] = track[t] @ D
+    return out

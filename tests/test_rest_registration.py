@@ -1,0 +1,103 @@
+"""Re-registration of resting objects (stages/rest_registration.py) on synthetic point clouds."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from stages.geometry import make_transform, rotation_about_z, rotation_angle, transform_points
+from stages.rest_registration import RestRegistrationParams, apply_corrections, register_rest_segments, rest_segments
+
+
+def l_block_points(count: int = 4000, seed: int = 0) -> np.ndarray:
+    """Surface points (count, 3) of an L-shaped block, 12 x 8 x 6 cm with a 5 x 4 x 4 cm step on
+    top: no symmetry about the vertical, so its yaw is observable. Object frame, metres."""
+    base = trimesh.creation.box(extents=[0.12, 0.08, 0.03])
+    step = trimesh.creation.box(extents=[0.05, 0.04, 0.03])
+    step.apply_translation([0.035, 0.02, 0.03])
+    mesh = trimesh.util.concatenate([base, step])
+    return np.asarray(trimesh.sample.sample_surface(mesh, count, seed=seed)[0])
+
+
+def yaw_about(T: np.ndarray, degrees: float) -> np.ndarray:
+    """``T`` turned by ``degrees`` about the vertical through its origin."""
+    return T @ make_transform(rotation_about_z(np.radians(degrees)))
+
+
+@pytest.fixture
+def scene():
+    """40 frames: rest at T0 (0-9), a push (10-19) turning the block by 30 deg about z, rest at
+    T1 (20-39). The chained track undershot the turn by 6 deg and holds that error from frame
+    20 on. scene_points gives the block at its true pose and a far-away distractor."""
+    model = l_block_points()
+    T0 = make_transform(None, [0.6, 0.1, 0.03])
+    T1 = make_transform(rotation_about_z(np.radians(30.0)), [0.65, 0.12, 0.03])
+    truth = [T0] * 10 + [T0] * 10 + [T1] * 20
+    track = np.array([T0] * 10 + [T0] * 10 + [yaw_about(T1, -6.0)] * 20)
+    for t in range(10, 20):  # the push: the truth and the chain move in steps
+        a = (t - 9) / 11
+        truth[t] = make_transform(rotation_about_z(np.radians(30.0 * a)), T0[:3, 3] * (1 - a) + T1[:3, 3] * a)
+        track[t] = yaw_about(truth[t], -6.0 * a)
+    distractor = np.random.default_rng(1).uniform([0.9, -0.2, 0.0], [1.0, -0.1, 0.1], (500, 3))
+    frames_true = [transform_points(T, model) for T in truth]
+
+    def scene_points(t):
+        return np.vstack([frames_true[t], distractor])
+
+    return model, np.array(truth), track, scene_points
+
+
+def test_rest_segments_are_runs_of_one_pose():
+    T = [np.eye(4)] * 6 + [make_transform(None, [0.01 * i, 0, 0]) for i in range(1, 4)] + [make_transform(None, [0.1, 0, 0])] * 5
+    kept = [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13]
+    assert rest_segments(np.array(T), kept, 5) == [[0, 1, 2, 3, 4, 5], [9, 10, 11, 12, 13]]
+    # frames that were not kept do not break a run, and short runs are no segments
+    assert rest_segments(np.array(T), [0, 2, 4, 9, 13], 2) == [[0, 2, 4], [9, 13]]
+
+
+def test_a_rest_segment_is_registered_and_the_push_interpolated(scene):
+    model, truth, track, scene_points = scene
+    result = register_rest_segments(track, list(range(40)), model, scene_points, RestRegistrationParams(min_points=500))
+    assert [r.outcome for r in result.segments] == ["registered"]
+    assert result.segments[0].rotation_deg == pytest.approx(6.0, abs=0.5)
+    err = [np.degrees(rotation_angle(result.track[t][:3, :3].T @ truth[t][:3, :3])) for t in range(40)]
+    before = [np.degrees(rotation_angle(track[t][:3, :3].T @ truth[t][:3, :3])) for t in range(40)]
+    assert max(err[:10]) < 1e-9  # the first segment defines the object frame
+    assert max(err[20:]) < 0.3 and min(before[20:]) > 5.9
+    assert np.linalg.norm(result.track[30][:3, 3] - truth[30][:3, 3]) < 0.002
+    # during the push the correction grows with the frame index; the chain's error grew too
+    assert max(err[10:20]) < 0.6
+
+
+def test_too_few_points_leave_the_track_as_it_was(scene):
+    model, truth, track, scene_points = scene
+    result = register_rest_segments(track, list(range(40)), model, scene_points,
+                                    RestRegistrationParams(min_points=10_000))
+    assert [r.outcome for r in result.segments] == ["too few points"]
+    assert np.array_equal(result.track, track)
+
+
+def test_a_sliding_fit_keeps_only_its_rotation(scene):
+    model, truth, track, scene_points = scene
+    # the chain also put the block 4 mm off: the fit's centroid shift is over a 1 mm limit,
+    # so only its rotation is taken, about the model's centroid
+    shifted = track.copy()
+    shifted[20:, 0, 3] += 0.004
+    result = register_rest_segments(shifted, list(range(40)), model, scene_points,
+                                    RestRegistrationParams(min_points=500, max_shift_m=0.001))
+    assert [r.outcome for r in result.segments] == ["rotation only"]
+    assert np.degrees(rotation_angle(result.track[30][:3, :3].T @ truth[30][:3, :3])) < 0.3
+    centroid = model.mean(axis=0)
+    assert np.allclose(transform_points(result.track[30], centroid[None])[0], transform_points(shifted[30], centroid[None])[0], atol=1e-9)
+
+
+def test_corrections_interpolate_between_segments():
+    track = np.array([make_transform(None, [0.01 * t, 0, 0]) for t in range(20)])
+    D1 = make_transform(rotation_about_z(np.radians(10.0)), [0.0, 0.02, 0.0])
+    out = apply_corrections(track, [(0, 4, np.eye(4)), (10, 14, D1)])
+    assert np.allclose(out[:5], track[:5])
+    assert np.allclose(out[12], track[12] @ D1) and np.allclose(out[19], track[19] @ D1)
+    middle = np.linalg.inv(track[7]) @ out[7]  # alpha = (7 - 4) / (10 - 4)
+    assert np.degrees(rotation_angle(middle[:3, :3])) == pytest.approx(5.0, abs=1e-9)
+    assert middle[1, 3] == pytest.approx(0.01)
