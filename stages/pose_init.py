@@ -62,6 +62,8 @@ def run(ctx) -> None:
     plane = json.loads((ctx.inputs["proposals"] / "plane.json").read_text())
     normal, offset = np.asarray(plane["normal"], dtype=np.float64), float(plane["offset"])
     robot_dir = ctx.inputs["robot_masks"]
+    with np.load(ctx.inputs["proposals"] / "points.npz") as npz:
+        proposal_points = {k: npz[k].astype(np.float64) for k in npz.files}
     depth = {}
 
     def depth_of(t):
@@ -125,12 +127,15 @@ def run(ctx) -> None:
         tracks[obj] = np.array([poses[t] for t in range(n)])
         stats[str(obj)] = {"first_frame": first, "steps": steps, "rejected_steps": rejected}
         if p.rest_registration.enabled:
-            # the object's points at its first pose: the fullest mask among the kept frames there
-            at_first = [t for t in kept if np.array_equal(tracks[obj][t], tracks[obj][first])]
-            t_model = max(at_first, key=lambda t: int((label_of[t] == obj + 1).sum()))
-            seen = label_of[t_model] == obj + 1
-            model_w = above_table(transform_points(T_wc, cam.backproject(depth_of(t_model), seen & ~robot_mask(t_model))[0]))
-            result = register_rest_segments(tracks[obj], kept, transform_points(np.linalg.inv(tracks[obj][t_model]), model_w),
+            # the object's points at its first pose: its proposal's points, clustered before the
+            # first poke (the first masked frame may already show it moved: a tip on contact)
+            model_w = proposal_points.get(f"proposal_{obj}")
+            if model_w is None:
+                at_first = [t for t in kept if np.array_equal(tracks[obj][t], tracks[obj][first])]
+                t_model = max(at_first, key=lambda t: int((label_of[t] == obj + 1).sum()))
+                seen = label_of[t_model] == obj + 1
+                model_w = above_table(transform_points(T_wc, cam.backproject(depth_of(t_model), seen & ~robot_mask(t_model))[0]))
+            result = register_rest_segments(tracks[obj], kept, transform_points(np.linalg.inv(tracks[obj][first]), model_w),
                                             scene_points, p.rest_registration)
             tracks[obj] = result.track
             stats[str(obj)]["rest_segments"] = [r.as_dict() for r in result.segments]

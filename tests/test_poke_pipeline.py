@@ -216,6 +216,9 @@ def test_initial_masks_and_poses_are_scored_against_ground_truth(tiny_store):
     box = init["box"]
     assert box["mask_iou"] > 0.5
     assert box["trans_mean_cm"] < 2.0 and box["rot_mean_deg"] < 15.0
+    segments = _show(tiny_store, "pose_init")["metrics"]["objects"]["0"]["rest_segments"]
+    assert segments and {s["outcome"] for s in segments} <= {"registered", "rotation only", "too few points", "poor fit", "too large"}
+    assert all(s["frames"][0] <= s["frames"][1] for s in segments)
     poses = Path(_show(tiny_store, "pose_init")["path"]) / "poses"
     tum = (poses / "object_0.tum").read_text().splitlines()
     assert len(tum) == _show(tiny_store, "poke")["metrics"]["frames"] and len(tum[0].split()) == 8
