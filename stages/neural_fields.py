@@ -13,6 +13,7 @@ object in its own frame. Outside its box an object has no density.
 from __future__ import annotations
 
 import math
+from contextlib import contextmanager
 
 import torch
 from torch import nn
@@ -123,8 +124,11 @@ class ObjectSDF(nn.Module):
         self.register_buffer("radius", torch.tensor(float(p.sphere_radius_fraction) * float((hi_t - lo_t).min()) / 2))
         self.log_beta = nn.Parameter(torch.tensor(math.log(p.beta_init_m)))
         self.beta_min = p.beta_min_m
+        self.beta_override: float | None = None  # set by `fixed_beta` while rendering
 
     def beta(self) -> torch.Tensor:
+        if self.beta_override is not None:
+            return torch.tensor(self.beta_override, device=self.log_beta.device)
         return self.log_beta.exp().clamp_min(self.beta_min)
 
     def inside(self, x: torch.Tensor) -> torch.Tensor:
@@ -173,3 +177,21 @@ class BackgroundField(nn.Module):
         out = self.net(self.encoding(x))
         sigma = F.softplus(out[:, 0] + self.density_shift) * 100.0
         return sigma, torch.sigmoid(out[:, 1:])
+
+
+@contextmanager
+def fixed_beta(objects, beta_m: float):
+    """Within the block, every ObjectSDF of ``objects`` renders with beta = ``beta_m`` metres
+    instead of its learned one (0: leave the learned beta). A small beta makes the density a
+    step at the zero level set, so a rendered opacity is that of the surface itself rather
+    than of the Laplace tail around it."""
+    if beta_m <= 0:
+        yield
+        return
+    for obj in objects:
+        obj.beta_override = float(beta_m)
+    try:
+        yield
+    finally:
+        for obj in objects:
+            obj.beta_override = None

@@ -143,6 +143,9 @@ class ReconstructParams:
     box_margin_m: float = 0.02  # around the object's points, in its frame
     mask_frame_stride: int = 4  # render masks for every n-th kept frame (the IoU is over those)
     mask_samples: int = 48
+    # beta (m) the masks are rendered with: the surface's silhouette. 0 = the learned beta (the
+    # paper's rule), whose Laplace tail adds a rim of ~1 beta around every object
+    mask_beta_m: float = 0.0005
     preview_frames: int = 3  # 0 = none
 
 

@@ -637,18 +637,20 @@ def render_masks(scene, data: TrainingData, object_ids, p, device, out: Path, ar
     """Rendered label PNGs (0 = none, id + 1 = object id) for every ``mask_frame_stride``-th kept frame."""
     import imageio.v3 as iio
     from stages.reconstruct import SampleCounts
+    from stages.neural_fields import fixed_beta
     from stages.robot_masks import load_arm_depth
 
     out.mkdir(parents=True, exist_ok=True)
     counts = SampleCounts(background=0, near_depth=0, object=p.mask_samples)
-    scene.update_occupancy()
     lut = np.zeros(256, np.uint8)
     for k, oid in enumerate(object_ids):
         lut[k + 1] = oid + 1
-    for i in progress(range(0, len(data.kept), max(1, p.mask_frame_stride)), desc="reconstruct: render masks", unit="frame"):
-        t = data.kept[i]
-        labels = render_object_masks(scene, data, i, counts, device, load_arm_depth(arm_depth_dir, t))
-        iio.imwrite(out / f"{t:06d}.png", lut[labels])
+    with fixed_beta(scene.objects, p.mask_beta_m):
+        scene.update_occupancy()
+        for i in progress(range(0, len(data.kept), max(1, p.mask_frame_stride)), desc="reconstruct: render masks", unit="frame"):
+            t = data.kept[i]
+            labels = render_object_masks(scene, data, i, counts, device, load_arm_depth(arm_depth_dir, t))
+            iio.imwrite(out / f"{t:06d}.png", lut[labels])
     scene.clear_occupancy()
 
 

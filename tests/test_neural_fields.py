@@ -248,3 +248,28 @@ def test_sparsity_spares_the_band_just_behind_the_background_surface():
     per_sample = (1 - math.exp(-500.0 / 2.5)) * 1024
     assert sparsity(0.0) == pytest.approx(2 * per_sample, rel=1e-5)  # the paper's: both count fully
     assert sparsity(0.02) == pytest.approx(per_sample, rel=1e-5)  # only the one beyond the 2 cm band
+
+
+def test_a_fixed_small_beta_renders_the_surface_silhouette():
+    from stages.neural_fields import fixed_beta
+
+    obj = ObjectSDF([-0.05] * 3, [0.05] * 3, ObjectFieldParams())  # a sphere (the prior) of radius obj.radius
+    r = float(obj.radius)
+
+    def opacity(offset_m: float) -> float:
+        """Opacity of a ray along x that passes the sphere's centre at lateral distance r + offset."""
+        t = stratified_samples(torch.tensor([0.0]), torch.tensor([0.1]), 400, None, jitter=False)
+        x = torch.stack([t[0] - 0.05, torch.full_like(t[0], r + offset_m), torch.zeros_like(t[0])], -1)
+        with torch.no_grad():
+            _, sigma, rgb = obj(x, torch.tensor([[1.0, 0.0, 0.0]]).expand(len(x), 3))
+        return float(composite(t, torch.ones(1), sigma[None, None], rgb[None, None])["opacity"][0])
+
+    # the learned beta (4 mm at the start) gives a rim: a ray 6 mm outside is half opaque
+    assert opacity(0.006) > 0.5
+    with fixed_beta([obj], 0.0005):
+        assert float(obj.beta()) == pytest.approx(0.0005)
+        # the silhouette is the surface's to within 1.5 mm
+        assert opacity(0.0015) < 0.5 and opacity(0.003) < 0.05 and opacity(-0.0005) > 0.95
+    assert float(obj.beta().detach()) == pytest.approx(0.004)  # restored
+    with fixed_beta([obj], 0.0):  # 0 leaves the learned beta
+        assert opacity(0.006) > 0.5
