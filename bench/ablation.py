@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import subprocess
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from poke_runs import poke_cmd, run_versions
@@ -41,15 +40,35 @@ def run_variant(store: Path, variant: str, extra: list[str]) -> dict[str, str]:
     return run_versions(poke("run", "evaluate", "-c", f"configs/ablations/{variant}.yaml", "--store", str(store), *extra))
 
 
-def cached_versions(store: Path, variant: str, extra: list[str]) -> dict[str, str] | None:
-    """The variant's stage -> version if no stage up to ``evaluate`` would run (each is up to
-    date, or cached: a stored version matches its key), from `poke status`, which runs
-    nothing; else None."""
-    out = poke("status", "evaluate", "-c", f"configs/ablations/{variant}.yaml", "--store", str(store), *extra)
-    rows = [l.split() for l in out.splitlines() if l.startswith("  ") and len(l.split()) >= 3]
-    if not rows or any(r[1] not in ("up-to-date", "cached") for r in rows):
-        return None
-    return {r[0]: r[2] for r in rows}
+def cached_versions(store: Path, extra: list[str]) -> dict[str, dict[str, str] | None]:
+    """Per variant, its stage -> version if no stage up to ``evaluate`` would run (each is up
+    to date, or cached: a stored version matches its key), else None.
+
+    The engine's own planner (what `poke status` prints), run in this process for all the
+    variants: five `poke status` processes cost five interpreters importing every stage.
+    ``extra`` may hold the -c / -s / --base arguments `poke run` takes.
+    """
+    import argparse
+
+    from pipeline.project import Project
+    from pipeline.scheduler import Scheduler
+    from pipeline.store import Store
+
+    ap = argparse.ArgumentParser(add_help=False)
+    ap.add_argument("-c", "--config", action="append", default=[])
+    ap.add_argument("-s", "--set", action="append", default=[])
+    ap.add_argument("--base", type=Path)
+    opts, _ = ap.parse_known_args(extra)
+    project = Project.find(REPO, store)
+    st = Store(project.store_root)
+    dag = project.dag()
+    found: dict[str, dict[str, str] | None] = {}
+    for variant in VARIANTS:
+        config = project.config(dag, [REPO / "configs" / "ablations" / f"{variant}.yaml", *opts.config], opts.set, opts.base)
+        plans = Scheduler(project, dag, config, st).plan(["evaluate"])
+        ok = plans and all(pl.status in ("up-to-date", "restore") for pl in plans)
+        found[variant] = {pl.stage: pl.version for pl in plans} if ok else None
+    return found
 
 
 def mesh_figure(store: Path, versions: dict[str, dict[str, str]], name: str, path: Path) -> None:
@@ -88,10 +107,9 @@ def main() -> int:
     args, extra = ap.parse_known_args()
     args.out.mkdir(parents=True, exist_ok=True)
     stamp = args.out / f".ablation_{args.object}.versions"
-    # check every variant at once (`poke status` runs nothing), then train the stale ones one
+    # check every variant (the planner runs nothing), then train the stale ones one
     # at a time: several reconstructions at once on the same CPU thrash (five took ~30x longer)
-    with ThreadPoolExecutor(len(VARIANTS)) as pool:
-        versions = dict(zip(VARIANTS, pool.map(lambda v: cached_versions(args.store, v, extra), VARIANTS)))
+    versions = cached_versions(args.store, extra)
     for variant in VARIANTS:
         if versions[variant] is None:
             print(f"ablation: running {variant}", flush=True)
