@@ -50,6 +50,7 @@ def cached_versions(store: Path, extra: list[str]) -> dict[str, dict[str, str] |
     """
     import argparse
 
+    from pipeline.fingerprint import CodeFingerprinter
     from pipeline.project import Project
     from pipeline.scheduler import Scheduler
     from pipeline.store import Store
@@ -62,10 +63,11 @@ def cached_versions(store: Path, extra: list[str]) -> dict[str, dict[str, str] |
     project = Project.find(REPO, store)
     st = Store(project.store_root)
     dag = project.dag()
+    code = CodeFingerprinter(project.root, st.memo)  # the variants share the code: hash it once
     found: dict[str, dict[str, str] | None] = {}
     for variant in VARIANTS:
         config = project.config(dag, [REPO / "configs" / "ablations" / f"{variant}.yaml", *opts.config], opts.set, opts.base)
-        plans = Scheduler(project, dag, config, st).plan(["evaluate"])
+        plans = Scheduler(project, dag, config, st, fingerprinter=code).plan(["evaluate"])
         ok = plans and all(pl.status in ("up-to-date", "restore") for pl in plans)
         found[variant] = {pl.stage: pl.version for pl in plans} if ok else None
     return found

@@ -51,12 +51,15 @@ class RunSummary:
 
 
 class Scheduler:
-    def __init__(self, project: Project, dag: Dag, config: ResolvedConfig, store: Store, echo: Callable[[str], None] | None = None):
+    def __init__(self, project: Project, dag: Dag, config: ResolvedConfig, store: Store, echo: Callable[[str], None] | None = None,
+                 fingerprinter: CodeFingerprinter | None = None):
+        """``fingerprinter``: share one between schedulers of the same code (its file digests
+        are cached), e.g. to plan several configs in one process."""
         self.project = project
         self.dag = dag
         self.config = config
         self.store = store
-        self.fingerprinter = CodeFingerprinter(project.root, store.memo)
+        self.fingerprinter = fingerprinter or CodeFingerprinter(project.root, store.memo)
         self.echo = echo or (lambda line: print(line, flush=True))
 
     # -- keys -------------------------------------------------------------------------
