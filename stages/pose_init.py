@@ -7,9 +7,10 @@ so far, in the object frame) against its points in the next frame; the steps are
 into a track of ``T_world_object``. The object frame at the first frame:
 the centroid of the first mask's points, axes aligned with the world.
 
-Then each rest segment after the first is re-registered against the object's points from its
-first rest segment (``stages.rest_registration``, ``pose_init.rest_registration``): the chain
-drifts during fast pushes, and a resting object is seen whole and sharp.
+Then each rest segment after the first is re-registered against the object's points from
+before its first poke, its proposal's cluster (``stages.rest_registration``,
+``pose_init.rest_registration``): the chain drifts during fast pushes, and a resting object is
+seen whole and sharp.
 """
 
 from __future__ import annotations

@@ -2,9 +2,10 @@
 
 A chained track (``pose_init``) drifts during each push: fast motion blurs the flow, and the
 steps undershoot the rotation. While an object rests, though, the camera sees it still and
-whole. So each rest segment after the first is registered by ICP: the object's points from the
-first rest segment (where the track is exact by construction) against the scene points around
-the object's predicted place, from the previous segment's correction onwards. Each registered
+whole. So each rest segment after the first is registered by ICP: the object's points at its
+first pose (the caller's model, e.g. its proposal cluster from before any poke) against the
+scene points around the object's predicted place, starting from the previous registered
+segment's correction (carried in the world frame). Each registered
 segment's points join the model. The corrections are object-frame transforms ``D``
 (``T_world_object_new = T_world_object @ D``), constant over a rest segment and interpolated
 over the motion between two segments.
