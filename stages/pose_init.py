@@ -137,7 +137,7 @@ def run(ctx) -> None:
                 seen = label_of[t_model] == obj + 1
                 model_w = above_table(transform_points(T_wc, cam.backproject(depth_of(t_model), seen & ~robot_mask(t_model))[0]))
             result = register_rest_segments(tracks[obj], kept, transform_points(np.linalg.inv(tracks[obj][first]), model_w),
-                                            scene_points, p.rest_registration)
+                                            scene_points, p.rest_registration, up=normal)
             tracks[obj] = result.track
             stats[str(obj)]["rest_segments"] = [r.as_dict() for r in result.segments]
             ctx.log.info("object %s: rest segments %s", obj, ", ".join(

@@ -6,9 +6,15 @@ whole. So each rest segment after the first is registered by ICP: the object's p
 first pose (the caller's model, e.g. its proposal cluster from before any poke) against the
 scene points around the object's predicted place, starting from the previous registered
 segment's correction (carried in the world frame). Each registered
-segment's points join the model. The corrections are object-frame transforms ``D``
-(``T_world_object_new = T_world_object @ D``), constant over a rest segment and interpolated
-over the motion between two segments.
+segment's points join the model. Each segment is registered at the frame of its few
+candidates that shows most of the object (the pusher may still cover it at the middle frame).
+A segment that cannot be registered (too few points, a poor fit) falls back on the table: an
+object pushed across a table keeps its support face unless it topples, so its pose relative to
+the first segment is a turn about the table normal and a slide along the table. The carried
+pose's tilt is removed, and its centroid put back at its first height, when the tilt is at most
+``max_tilt_deg`` (beyond, the object may have toppled and the pose is left as it was). The
+corrections are object-frame transforms ``D`` (``T_world_object_new = T_world_object @ D``),
+constant over a rest segment and interpolated over the motion between two segments.
 
 Units: metres and radians; transforms (4, 4).
 """
@@ -21,7 +27,8 @@ from typing import Callable
 import numpy as np
 from scipy.spatial import cKDTree
 
-from stages.geometry import invert, matrix_to_rotvec, rotation_angle, rotvec_to_matrix, transform_points
+from stages.geometry import (invert, matrix_to_quat, matrix_to_rotvec, quat_to_matrix, rotation_angle, rotvec_to_matrix,
+                             transform_points)
 from stages.registration import icp, voxel_merge
 
 
@@ -36,6 +43,9 @@ class RestRegistrationParams:
     max_shift_m: float = 0.01  # ICP moving the model's centroid more keeps only its rotation
     model_voxel_m: float = 0.003
     normal_radius_m: float = 0.01  # the target's normals for point-to-plane ICP
+    candidate_frames: int = 5  # frames of a segment tried for its registration (evenly spaced)
+    upright_fallback: bool = True  # an unregistered segment keeps its support face on the table
+    max_tilt_deg: float = 20.0  # a carried tilt above this may be a topple: no fallback
 
 
 @dataclass
@@ -50,11 +60,14 @@ class SegmentResult:
     rotation_deg: float = 0.0
     shift_m: float = 0.0
     outcome: str = "registered"  # registered | rotation only | too few points | poor fit | too large
+    frame: int = -1  # the frame it was registered at
+    tilt_removed_deg: float = 0.0  # the upright fallback's correction (0: not applied)
 
     def as_dict(self) -> dict:
-        return {"frames": [self.first, self.last], "target_points": self.target_points,
+        return {"frames": [self.first, self.last], "frame": self.frame, "target_points": self.target_points,
                 "fitness": round(self.fitness, 3), "rotation_deg": round(self.rotation_deg, 2),
-                "shift_cm": round(self.shift_m * 100, 2), "outcome": self.outcome}
+                "shift_cm": round(self.shift_m * 100, 2), "outcome": self.outcome,
+                "tilt_removed_deg": round(self.tilt_removed_deg, 2)}
 
 
 @dataclass
@@ -79,29 +92,64 @@ def rest_segments(track: np.ndarray, kept: list[int], min_frames: int) -> list[l
     return [r for r in runs if len(r) >= min_frames]
 
 
+def candidate_frames(segment: list[int], count: int) -> list[int]:
+    """Up to ``count`` frames of ``segment``, evenly spaced, the middle one first."""
+    middle = segment[len(segment) // 2]
+    picks = [segment[i] for i in np.linspace(0, len(segment) - 1, max(count, 1)).round().astype(int)]
+    return [middle] + [t for t in dict.fromkeys(picks) if t != middle][: max(count - 1, 0)]
+
+
+def upright_pose(T: np.ndarray, T_ref: np.ndarray, up: np.ndarray, centroid: np.ndarray) -> tuple[np.ndarray, float]:
+    """``T`` (4, 4, T_world_object) made a planar motion of ``T_ref``: its rotation relative to
+    ``T_ref`` reduced to the twist about ``up`` (unit table normal, world), and its
+    ``centroid`` (3, object frame) moved along ``up`` to its height at ``T_ref``; the tilt
+    removed (radians) beside it."""
+    R_rel = T[:3, :3] @ T_ref[:3, :3].T
+    q = matrix_to_quat(R_rel)
+    twist = np.append(up * float(q[:3] @ up), q[3])
+    if np.linalg.norm(twist) < 1e-9:  # a half turn about a horizontal axis: no twist is defined
+        return T.copy(), float(np.pi)
+    R_twist = quat_to_matrix(twist / np.linalg.norm(twist))
+    tilt = rotation_angle(R_rel @ R_twist.T)
+    out = np.eye(4)
+    out[:3, :3] = R_twist @ T_ref[:3, :3]
+    c = transform_points(T, centroid[None])[0]
+    c_ref = transform_points(T_ref, centroid[None])[0]
+    c = c - up * float((c - c_ref) @ up)
+    out[:3, 3] = c - out[:3, :3] @ centroid
+    return out, float(tilt)
+
+
 def register_rest_segments(track: np.ndarray, kept: list[int], model_object: np.ndarray,
-                           scene_points: Callable[[int], np.ndarray], p: RestRegistrationParams) -> RestRegistration:
+                           scene_points: Callable[[int], np.ndarray], p: RestRegistrationParams,
+                           up: np.ndarray | None = None) -> RestRegistration:
     """Register every rest segment after the first one of ``track`` (n, 4, 4, T_world_object).
 
     model_object (N, 3): the object's points in its own frame, seen at the first segment's
     pose. scene_points(t) -> (M, 3): world points of frame t that may be the object (robot and
-    table removed). Each segment is registered at its middle frame.
+    table removed). Each segment is registered at the candidate frame with most target points.
+    up (3,): the table's unit normal in the world, for the upright fallback (None: no fallback).
     """
     track = np.asarray(track, dtype=np.float64)
     segments = rest_segments(track, kept, p.min_frames)
     model = np.asarray(model_object, dtype=np.float64)
+    centroid = model.mean(axis=0) if len(model) else np.zeros(3)
     D = np.eye(4)
     C_world = np.eye(4)
     keys = [(segments[0][0], segments[0][-1], np.eye(4))] if segments else []
+    T_ref = track[segments[0][0]] if segments else np.eye(4)
     results = []
     for seg in segments[1:]:
-        t = seg[len(seg) // 2]
-        guess = C_world @ track[t]
-        model_w = transform_points(guess, model)
-        points = scene_points(t)
-        near = cKDTree(model_w).query(points, distance_upper_bound=p.crop_m)[0] < p.crop_m if len(points) else np.zeros(0, bool)
-        target = points[near]
-        res = SegmentResult(seg[0], seg[-1], len(target))
+        best = None
+        for t in candidate_frames(seg, p.candidate_frames):
+            guess = C_world @ track[t]
+            model_w = transform_points(guess, model)
+            points = scene_points(t)
+            near = cKDTree(model_w).query(points, distance_upper_bound=p.crop_m)[0] < p.crop_m if len(points) else np.zeros(0, bool)
+            if best is None or near.sum() > len(best[3]):
+                best = (t, guess, model_w, points[near])
+        t, guess, model_w, target = best
+        res = SegmentResult(seg[0], seg[-1], len(target), frame=t)
         if len(target) < p.min_points:
             res.outcome = "too few points"
         else:
@@ -127,6 +175,12 @@ def register_rest_segments(track: np.ndarray, kept: list[int], model_object: np.
                 registered = transform_points(C, model_w)
                 close = cKDTree(registered).query(target)[0] < p.crop_m / 4
                 model = voxel_merge(model, transform_points(invert(track[t] @ D), target[close]), p.model_voxel_m)
+        if res.outcome not in ("registered", "rotation only") and p.upright_fallback and up is not None:
+            upright, tilt = upright_pose(track[t] @ D, T_ref, np.asarray(up, dtype=np.float64), centroid)
+            if np.degrees(tilt) <= p.max_tilt_deg:
+                D = invert(track[t]) @ upright
+                C_world = upright @ invert(track[t])
+                res.tilt_removed_deg = float(np.degrees(tilt))
         keys.append((seg[0], seg[-1], D.copy()))
         results.append(res)
     return RestRegistration(apply_corrections(track, keys), results)

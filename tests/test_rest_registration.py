@@ -101,3 +101,52 @@ def test_corrections_interpolate_between_segments():
     middle = np.linalg.inv(track[7]) @ out[7]  # alpha = (7 - 4) / (10 - 4)
     assert np.degrees(rotation_angle(middle[:3, :3])) == pytest.approx(5.0, abs=1e-9)
     assert middle[1, 3] == pytest.approx(0.01)
+
+
+def tilted_about_x(T: np.ndarray, degrees: float, centroid: np.ndarray) -> np.ndarray:
+    """``T`` tipped by ``degrees`` about the world x axis through the object's ``centroid``."""
+    c = transform_points(T, centroid[None])[0]
+    a = np.radians(degrees)
+    R = np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+    return make_transform(R, c + 0.003 * np.array([0, 0, 1.0])) @ make_transform(None, -c) @ T
+
+
+def test_an_unregistered_segment_falls_back_on_the_table(scene):
+    model, truth, track, scene_points = scene
+    # the chain tipped the block by 5 deg and lifted it by 3 mm over the push; the rest cannot
+    # be registered (too few points), so only the table says how it lies
+    centroid = model.mean(axis=0)
+    tipped = track.copy()
+    for t in range(10, 40):
+        tipped[t] = tilted_about_x(track[t], 5.0 * min((t - 9) / 11, 1.0), centroid)
+    up = np.array([0, 0, 1.0])
+    result = register_rest_segments(tipped, list(range(40)), model, scene_points,
+                                    RestRegistrationParams(min_points=10_000), up=up)
+    seg = result.segments[0]
+    assert seg.outcome == "too few points" and seg.tilt_removed_deg == pytest.approx(5.0, abs=0.05)
+    for t in (20, 30, 39):
+        # the chain's yaw error (6 deg) stays, its tilt is gone, and the centroid is back at its height
+        err = result.track[t][:3, :3].T @ truth[t][:3, :3]
+        assert np.degrees(rotation_angle(err)) == pytest.approx(6.0, abs=0.01)
+        assert abs(transform_points(result.track[t], centroid[None])[0][2] - transform_points(truth[t], centroid[None])[0][2]) < 1e-9
+    assert np.abs(result.track[5] - tipped[5]).max() < 1e-12  # the first segment is the reference
+    # without a table normal, or beyond max_tilt_deg (a topple), the pose is left as it was
+    for kwargs, params in (({}, RestRegistrationParams(min_points=10_000)),
+                           ({"up": up}, RestRegistrationParams(min_points=10_000, max_tilt_deg=4.0))):
+        result = register_rest_segments(tipped, list(range(40)), model, scene_points, params, **kwargs)
+        assert np.array_equal(result.track, tipped) and result.segments[0].tilt_removed_deg == 0.0
+
+
+def test_a_segment_is_registered_where_the_object_is_seen_best(scene):
+    model, truth, track, scene_points = scene
+    # the pusher still covers the block at the segment's middle frame (30): half its points
+    # are gone there; the last frame shows it whole
+    def occluded(t):
+        points = scene_points(t)
+        return points[points[:, 0] > 0.65] if 21 <= t <= 38 else points
+
+    result = register_rest_segments(track, list(range(40)), model, occluded,
+                                    RestRegistrationParams(min_points=500, candidate_frames=3))
+    seg = result.segments[0]
+    assert seg.frame in (20, 39) and seg.outcome == "registered"
+    assert np.degrees(rotation_angle(result.track[30][:3, :3].T @ truth[30][:3, :3])) < 0.3
