@@ -6,8 +6,10 @@ whole. So each rest segment after the first is registered by ICP: the object's p
 first pose (the caller's model, e.g. its proposal cluster from before any poke) against the
 scene points around the object's predicted place, starting from the previous registered
 segment's correction (carried in the world frame). Each registered
-segment's points join the model. Each segment is registered at the frame of its few
-candidates that shows most of the object (the pusher may still cover it at the middle frame).
+segment's points join the model. Each segment is registered at its middle frame, or at the
+frame of ``candidate_frames`` evenly spaced ones that shows most of the object (the pusher
+may still cover it at the middle frame; on the default scene that changed no outcome and
+moved the init errors by noise, within 0.2 deg, so the default is the middle frame).
 A segment that cannot be registered (too few points, a poor fit) falls back on the table: an
 object pushed across a table keeps its support face unless it topples, so its pose relative to
 the first segment is a turn about the table normal and a slide along the table. The carried
@@ -43,7 +45,7 @@ class RestRegistrationParams:
     max_shift_m: float = 0.01  # ICP moving the model's centroid more keeps only its rotation
     model_voxel_m: float = 0.003
     normal_radius_m: float = 0.01  # the target's normals for point-to-plane ICP
-    candidate_frames: int = 5  # frames of a segment tried for its registration (evenly spaced)
+    candidate_frames: int = 1  # frames of a segment tried for its registration (evenly spaced; 1 = the middle one)
     upright_fallback: bool = True  # an unregistered segment keeps its support face on the table
     max_tilt_deg: float = 20.0  # a carried tilt above this may be a topple: no fallback
 
