@@ -22,10 +22,12 @@ def sample_surface(mesh: trimesh.Trimesh, count: int, seed: int) -> tuple[np.nda
     """Points drawn uniformly by area on the outer surface of `mesh`, with the normal of the
     face each one lies on.
 
-    A model made of overlapping closed parts (a convex decomposition such as pybullet's VHACD
-    teddy) has faces inside other parts; nothing can see or reconstruct them, so samples that
-    fall strictly inside another closed part are drawn again (`inside_other_closed_part`).
-    A mesh of one part, or of open parts, is sampled as it is.
+    A model made of several closed parts (a convex decomposition such as pybullet's VHACD
+    teddy) has faces inside other parts, and faces in the cracks between parts that nearly
+    touch; nothing can see or reconstruct them. Samples that fall strictly inside another
+    closed part (`inside_other_closed_part`), or from which no ray escapes the mesh
+    (`visible_from_outside`), are drawn again. A mesh of one part, or of open parts, is
+    sampled as it is.
 
     Returns points (count, 3) in the mesh's units and unit normals (count, 3). The same seed
     gives the same samples.
@@ -42,6 +44,7 @@ def sample_surface(mesh: trimesh.Trimesh, count: int, seed: int) -> tuple[np.nda
     while total < count:
         points, face_index = trimesh.sample.sample_surface(merged, 2 * count, seed=int(rng.integers(2**31)))
         outer = ~inside_other_closed_part(points, part_of_face[face_index], parts)
+        outer[outer] = visible_from_outside(points[outer], merged.face_normals[face_index[outer]], merged)
         points_kept.append(points[outer])
         normals_kept.append(merged.face_normals[face_index[outer]])
         total += int(outer.sum())
@@ -83,6 +86,39 @@ def inside_other_closed_part(points: np.ndarray, own_part: np.ndarray, parts: li
         signed = scene.compute_signed_distance(o3d.core.Tensor(points[others].astype(np.float32))).numpy()
         inside[others[signed < -margin_m]] = True
     return inside
+
+
+def hemisphere_directions(count: int) -> np.ndarray:
+    """``count`` unit vectors (count, 3) spread evenly over the sphere (a Fibonacci lattice)."""
+    i = np.arange(count) + 0.5
+    z = 1.0 - 2.0 * i / count
+    phi = np.pi * (3.0 - np.sqrt(5.0)) * i
+    r = np.sqrt(1.0 - z * z)
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+
+
+def visible_from_outside(points: np.ndarray, normals: np.ndarray, mesh: trimesh.Trimesh,
+                         directions: int = 64, offset_m: float = 1e-4, min_cos: float = 0.25,
+                         chunk: int = 20_000) -> np.ndarray:
+    """Whether each surface point (N, 3, metres) can be seen from outside ``mesh``: some ray
+    from it (started ``offset_m`` off the surface along its outward unit normal, ``normals``
+    (N, 3)), among ``directions`` spread over the sphere and within 75 degrees of the normal
+    (cosine > ``min_cos``: a depth camera sees no surface more grazing than that), leaves the
+    mesh without hitting it. A face in a crack between two parts that nearly touch, or in a
+    closed cavity, is not visible; a face in an open concavity is. Returns a bool array (N,)."""
+    dirs = hemisphere_directions(directions)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, dtype=np.float32)),
+                        o3d.core.Tensor(np.asarray(mesh.faces, dtype=np.uint32)))
+    visible = np.zeros(len(points), dtype=bool)
+    for start in range(0, len(points), chunk):
+        p, n = points[start:start + chunk], normals[start:start + chunk]
+        point, ray = np.nonzero(n @ dirs.T > min_cos)
+        origins = p[point] + offset_m * n[point]
+        rays = np.concatenate([origins, dirs[ray]], axis=1).astype(np.float32)
+        escaped = np.isinf(scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy())
+        visible[start:start + chunk] = np.bincount(point[escaped], minlength=len(p)) > 0
+    return visible
 
 
 def voxel_downsample(points: np.ndarray, voxel_m: float) -> np.ndarray:

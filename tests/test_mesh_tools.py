@@ -265,3 +265,28 @@ def test_mesh_metrics_score_a_convex_decomposition_like_its_outer_surface():
     with_sheet = trimesh.util.concatenate([union, sheet])
     points, _ = sample_surface(with_sheet, 20_000, seed=1)
     assert abs(np.mean(np.abs(points[:, 0]) < 1e-9) - 0.01 / 0.11) < 0.01
+
+
+def test_sample_surface_skips_the_faces_of_a_crack_between_parts():
+    # two 10 cm cubes 0.5 mm apart along x: their facing sides (x = 0 and x = 0.5 mm) are on
+    # the union's boundary but in a crack that no camera sees into
+    left = trimesh.creation.box(extents=[0.1, 0.1, 0.1])
+    left.apply_translation([-0.05, 0.0, 0.0])
+    right = trimesh.creation.box(extents=[0.1, 0.1, 0.1])
+    right.apply_translation([0.0505, 0.0, 0.0])
+    points, normals = sample_surface(trimesh.util.concatenate([left, right]), 20_000, seed=3)
+    in_crack = (points[:, 0] > -1e-6) & (points[:, 0] < 0.0005 + 1e-6)
+    # without the visibility test 2 of the 12 equal faces, 1/6 of the samples; only a rim at
+    # the crack's mouth, where rays 75 deg off the normal escape (~2 mm wide), is left
+    assert in_crack.mean() < 0.02
+    # the ten outer faces share the rest evenly: the far end of the left cube has 1/10
+    assert abs(np.isclose(points[:, 0], -0.1).mean() - 0.1) < 0.01
+    # an open concavity stays visible: the inside of a U made of three boxes
+    base = trimesh.creation.box(extents=[0.1, 0.02, 0.1])
+    arm_a = trimesh.creation.box(extents=[0.02, 0.1, 0.1])
+    arm_a.apply_translation([-0.04, 0.06, 0.0])
+    arm_b = arm_a.copy()
+    arm_b.apply_translation([0.08, 0.0, 0.0])
+    u_points, u_normals = sample_surface(trimesh.util.concatenate([base, arm_a, arm_b]), 20_000, seed=4)
+    inner_floor = np.isclose(u_points[:, 1], 0.01) & (np.abs(u_points[:, 0]) < 0.03)
+    assert inner_floor.mean() > 0.03
