@@ -129,7 +129,8 @@ def register_rest_segments(track: np.ndarray, kept: list[int], model_object: np.
 
     model_object (N, 3): the object's points in its own frame, seen at the first segment's
     pose. scene_points(t) -> (M, 3): world points of frame t that may be the object (robot and
-    table removed). Each segment is registered at the candidate frame with most target points.
+    table removed). Each segment is registered at its middle frame, or at the one of
+    ``p.candidate_frames`` evenly spaced frames with the most target points.
     up (3,): the table's unit normal in the world, for the upright fallback (None: no fallback).
     """
     track = np.asarray(track, dtype=np.float64)
