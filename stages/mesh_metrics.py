@@ -88,7 +88,7 @@ def inside_other_closed_part(points: np.ndarray, own_part: np.ndarray, parts: li
     return inside
 
 
-def hemisphere_directions(count: int) -> np.ndarray:
+def sphere_directions(count: int) -> np.ndarray:
     """``count`` unit vectors (count, 3) spread evenly over the sphere (a Fibonacci lattice)."""
     i = np.arange(count) + 0.5
     z = 1.0 - 2.0 * i / count
@@ -106,7 +106,7 @@ def visible_from_outside(points: np.ndarray, normals: np.ndarray, mesh: trimesh.
     (cosine > ``min_cos``: a depth camera sees no surface more grazing than that), leaves the
     mesh without hitting it. A face in a crack between two parts that nearly touch, or in a
     closed cavity, is not visible; a face in an open concavity is. Returns a bool array (N,)."""
-    dirs = hemisphere_directions(directions)
+    dirs = sphere_directions(directions)
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, dtype=np.float32)),
                         o3d.core.Tensor(np.asarray(mesh.faces, dtype=np.uint32)))
