@@ -59,9 +59,32 @@ class GridEncoding(nn.Module):
         return float(((self.hi - self.lo) / torch.tensor([r - 1 for r in res])).min())
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        u = (2 * (x - self.lo) / (self.hi - self.lo) - 1).view(1, -1, 1, 1, 3)
-        feats = [F.grid_sample(g, u, mode="bilinear", padding_mode="border", align_corners=True) for g in self.grids]
-        return torch.cat(feats, dim=1).view(self.out_dim, -1).t()
+        u = 2 * (x - self.lo) / (self.hi - self.lo) - 1
+        return torch.cat([grid_lookup(g, u) for g in self.grids], dim=1)
+
+
+def grid_lookup(grid: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """Trilinear interpolation of ``grid`` (1, C, D, H, W) at points ``u`` (N, 3) in [-1, 1]
+    (x, y, z; corners aligned, the border value outside) -> (N, C).
+
+    PyTorch's CPU 3D sampler runs one thread per batch item, so with many points per grid
+    cell the points are split into as many batch items as there are threads, over views of
+    one grid (the gradient adds up). With few points per cell the split's per-item gradient
+    buffers would cost more than it saves, so then (and on a GPU) it is one call."""
+    n = u.shape[0]
+    k = torch.get_num_threads() if u.device.type == "cpu" else 1
+    if k < 2 or n * _SPLIT_POINTS_PER_CELL < grid.numel():
+        out = F.grid_sample(grid, u.view(1, -1, 1, 1, 3), mode="bilinear", padding_mode="border", align_corners=True)
+        return out.view(grid.shape[1], n).t()
+    m = -(-n // k)
+    parts = F.pad(u, (0, 0, 0, m * k - n)).view(k, m, 1, 1, 3)
+    out = F.grid_sample(grid.expand(k, -1, -1, -1, -1), parts, mode="bilinear", padding_mode="border", align_corners=True)
+    return out.view(k, grid.shape[1], m).permute(0, 2, 1).reshape(k * m, grid.shape[1])[:n]
+
+
+# split when points * this >= the grid's values: measured on the default scene's grids on 2
+# cores (with fewer points, zeroing the per-item gradient buffers costs more than the split saves)
+_SPLIT_POINTS_PER_CELL = 40
 
 
 class FrequencyEncoding(nn.Module):

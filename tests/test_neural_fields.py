@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from torch.nn import functional as F
 
 from stages.decomposed_scene import DecomposedScene
 from stages.geometry import rotvec_to_matrix
@@ -118,6 +119,29 @@ def test_rest_frame_labels_carry_the_last_moving_mask():
     assert out[3, 0].tolist() == [0, 1, 0, 0]  # the robot pixel stays unlabelled
     assert (out[1:, 2, 3] == 2).all() and (out[:, 1] == 0).all()
     assert np.array_equal(out[labels > 0], labels[labels > 0])  # moving frames unchanged
+
+
+def test_grid_lookup_split_over_threads_is_the_single_call():
+    from stages.neural_fields import grid_lookup
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        g = torch.randn(1, 2, 5, 6, 7, generator=torch.Generator().manual_seed(0), requires_grad=True)
+        u = (torch.rand(1001, 3, generator=torch.Generator().manual_seed(1)) * 2.4 - 1.2).requires_grad_(True)
+        ref = F.grid_sample(g, u.view(1, -1, 1, 1, 3), mode="bilinear", padding_mode="border",
+                            align_corners=True).view(2, -1).t()
+        out = grid_lookup(g, u)  # 1001 points for 420 values: split in two
+        assert out.shape == (1001, 2)
+        assert torch.allclose(out, ref, atol=1e-6)
+        weights = torch.randn(1001, 2, generator=torch.Generator().manual_seed(2))
+        g_ref, u_ref = torch.autograd.grad((ref * weights).sum(), [g, u])
+        g_out, u_out = torch.autograd.grad((out * weights).sum(), [g, u])
+        assert torch.allclose(g_out, g_ref, atol=1e-5) and torch.allclose(u_out, u_ref, atol=1e-4)
+        few = grid_lookup(g, u[:3])  # too few points to split
+        assert torch.allclose(few, ref[:3], atol=1e-6)
+    finally:
+        torch.set_num_threads(threads)
 
 
 def test_ray_sampler_rules():
