@@ -27,7 +27,6 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from stages.geometry import (invert, matrix_to_quat, matrix_to_rotvec, quat_to_matrix, rotation_angle, rotvec_to_matrix,
                              transform_points)
@@ -133,6 +132,8 @@ def register_rest_segments(track: np.ndarray, kept: list[int], model_object: np.
     ``p.candidate_frames`` evenly spaced frames with the most target points.
     up (3,): the table's unit normal in the world, for the upright fallback (None: no fallback).
     """
+    from scipy.spatial import cKDTree  # here, not at the top: every `poke` command imports this module
+
     track = np.asarray(track, dtype=np.float64)
     segments = rest_segments(track, kept, p.min_frames)
     model = np.asarray(model_object, dtype=np.float64)
@@ -143,15 +144,17 @@ def register_rest_segments(track: np.ndarray, kept: list[int], model_object: np.
     T_ref = track[segments[0][0]] if segments else np.eye(4)
     results = []
     for seg in segments[1:]:
+        # the track is constant over a rest segment: one predicted model for all its frames
+        guess = C_world @ track[seg[0]]
+        model_w = transform_points(guess, model)
+        model_tree = cKDTree(model_w)
         best = None
         for t in candidate_frames(seg, p.candidate_frames):
-            guess = C_world @ track[t]
-            model_w = transform_points(guess, model)
             points = scene_points(t)
-            near = cKDTree(model_w).query(points, distance_upper_bound=p.crop_m)[0] < p.crop_m if len(points) else np.zeros(0, bool)
-            if best is None or near.sum() > len(best[3]):
-                best = (t, guess, model_w, points[near])
-        t, guess, model_w, target = best
+            near = model_tree.query(points, distance_upper_bound=p.crop_m)[0] < p.crop_m if len(points) else np.zeros(0, bool)
+            if best is None or near.sum() > len(best[1]):
+                best = (t, points[near])
+        t, target = best
         res = SegmentResult(seg[0], seg[-1], len(target), frame=t)
         if len(target) < p.min_points:
             res.outcome = "too few points"
