@@ -107,5 +107,5 @@ def test_surface_loss_is_zero_on_the_surface_truncated_far_off_and_pulls_the_pos
         opt.zero_grad()
         surface_loss(scene, batch, 0.01).backward()
         opt.step()
-    x_shift = float(scene.object_poses(torch.tensor([1]))[0, 0, 0, 3])
+    x_shift = float(scene.object_poses(torch.tensor([1]))[0, 0, 0, 3].detach())
     assert abs(x_shift) < 0.001  # the pose moved back onto the measured points
