@@ -473,7 +473,7 @@ def train(scene: DecomposedScene, data: TrainingData, p, device, progress, log) 
         poses_on = phase == "joint"
         scene.pose_twists.requires_grad_(poses_on)
         # fused: one kernel for all parameters (on this 2-core CPU 4.6 ms a step against 20.5 ms
-        # for PyTorch's default per-tensor loop, on the default scene's 9 M grid values)
+        # for PyTorch's default per-tensor loop, on the default scene's 7 M grid values)
         opt = torch.optim.Adam(groups, betas=(0.9, 0.99), eps=1e-15 if device.type == "cuda" else 1e-12,
                                fused=device.type in ("cpu", "cuda"))
         # twist = (translation rho (m), rotation phi (rad)): Adam moves each component by about
