@@ -5,7 +5,9 @@ frame, and carried over from the previous one), minus the robot mask, closed and
 hole-filled, then completed with the above-table depth region it lies in, split into
 connected components. Components belong to the object being poked
 at that moment (the poke events name its proposal): the largest one, and any that overlap
-that object's mask in the previous frame. Label PNGs: 0 = none, k + 1 = proposal k.
+that object's mask in the previous frame. Once the object has had a mask, the largest
+component counts only if it lies near that last mask (``max_mask_jump_px``): an object pushed
+out of the image must not hand its label to flow elsewhere. Label PNGs: 0 = none, k + 1 = proposal k.
 
 The robot mask (dilated by a margin, since flow bleeds past the arm's edge) is removed from
 the flow seed. The depth completion uses a depth-aware robot mask instead: near the arm, only
@@ -36,6 +38,10 @@ class MaskParams:
     # around it (0 turns the depth-aware robot mask off: the dilated mask is used throughout)
     robot_depth_tol_m: float = 0.015
     robot_depth_window_px: int = 12  # how far from a pixel the arm's rendered depth is looked up
+    # once an object has a mask, the largest moving component is its own only within this of
+    # its last mask (0: anywhere): when it leaves the image or hides behind the arm, flow
+    # elsewhere (another object at the arm's edge) must not take its label
+    max_mask_jump_px: int = 40
 
 
 def poke_windows(events: list[dict]) -> list[tuple[int, int, int]]:
@@ -91,6 +97,40 @@ def complete_with_regions(mask, regions, min_overlap: float):
     area = stats[:, cv2.CC_STAT_AREA]
     take = (covered >= min_overlap * area) & (np.arange(count) > 0)
     return mask | take[comp]
+
+
+def touches_image_border(mask) -> bool:
+    """Whether the (H, W) bool mask has a pixel on the image's outermost rows or columns."""
+    return bool(mask[0].any() or mask[-1].any() or mask[:, 0].any() or mask[:, -1].any())
+
+
+def object_components(moving, last, min_component_px: int, max_jump_px: int):
+    """The poked object's part of a frame's moving pixels ``moving`` (H, W) bool: its largest
+    connected component of at least ``min_component_px`` pixels, and every one overlapping the
+    object's mask in the previous frame, ``last`` ((H, W) bool, None before its first mask).
+    With a last mask and ``max_jump_px`` > 0 the largest component counts only if it comes
+    within ``max_jump_px`` pixels of that mask. Returns (H, W) bool."""
+    import cv2
+    import numpy as np
+
+    count, comp, stats, _ = cv2.connectedComponentsWithStats(moving.astype(np.uint8), connectivity=8)
+    sizes = stats[1:, cv2.CC_STAT_AREA]
+    keep = np.zeros(moving.shape, dtype=bool)
+    if not len(sizes) or sizes.max() < min_component_px:
+        return keep
+    largest = 1 + int(np.argmax(sizes))
+    near_last = None
+    if max_jump_px > 0 and last is not None:
+        r = 2 * max_jump_px + 1
+        near_last = cv2.dilate(last.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (r, r))) > 0
+    for c in range(1, count):
+        if stats[c, cv2.CC_STAT_AREA] < min_component_px:
+            continue
+        part = comp == c
+        if (c == largest and (near_last is None or (part & near_last).any())) or (
+                last is not None and (part & last).any()):
+            keep |= part
+    return keep
 
 
 def arm_like_pixels(band, arm_depth, depth, radius_px: int, tol_m: float):
@@ -161,17 +201,7 @@ def run(ctx) -> None:
                     arm_like = arm_like_pixels(arm, load_arm_depth(arm_depth_dir, t), depth,
                                                p.robot_depth_window_px, p.robot_depth_tol_m)
                 m = complete_with_regions(m, above & ~arm_like, p.completion_overlap)
-            count, comp, stats, _ = cv2.connectedComponentsWithStats(m.astype(np.uint8), connectivity=8)
-            sizes = stats[1:, cv2.CC_STAT_AREA]
-            keep = np.zeros(m.shape, dtype=bool)
-            if len(sizes) and sizes.max() >= p.min_component_px:
-                largest = 1 + int(np.argmax(sizes))
-                for c in range(1, count):
-                    if stats[c, cv2.CC_STAT_AREA] < p.min_component_px:
-                        continue
-                    part = comp == c
-                    if c == largest or (owner in previous and (part & previous[owner]).any()):
-                        keep |= part
+            keep = object_components(m, previous.get(owner), p.min_component_px, p.max_mask_jump_px)
             if keep.any():
                 labels[keep] = owner + 1
                 previous[owner] = keep

@@ -4,7 +4,11 @@ For each object and each recorded frame pair in which it has a mask: scene flow 
 back-projected flow and depth inside the mask, a robust least-squares rigid fit (RANSAC
 Kabsch), refined by ICP (open3d) of the object's point model (the masked points gathered
 so far, in the object frame) against its points in the next frame; the steps are chained
-into a track of ``T_world_object``. The object frame at the first frame:
+into a track of ``T_world_object``. ICP takes only the model points that the next depth image
+would show at the flow's predicted pose: the hidden side of a roundish object, and its part
+behind the pusher, otherwise pull the visible points round (the duck spun up to 8 deg a
+frame in a pure slide). Where the object's mask touches the image border, the flow's step is
+kept: ICP turns the cut outline along the border. The object frame at the first frame:
 the centroid of the first mask's points, axes aligned with the world.
 
 Then each rest segment after the first is re-registered against the object's points from
@@ -31,6 +35,12 @@ class PoseInitParams:
     model_voxel_m: float = 0.003  # the object's point model for frame-to-model ICP
     icp_point_to_plane: bool = True
     max_icp_slide_m: float = 0.003  # ICP moving the flow's points this much more is not trusted
+    # frame-to-model ICP uses only the model points the next depth image would show at the
+    # flow's predicted pose (0 = the whole model): hidden ones pull the visible points off
+    icp_visible_tolerance_m: float = 0.01
+    # the object's outline cut by the image border leaves ICP free to turn along the cut:
+    # then the flow's step is kept
+    icp_at_image_border: bool = False
     table_clearance_m: float = 0.004  # scene points this close to the table plane are the table
     rest_registration: RestRegistrationParams = field(default_factory=RestRegistrationParams)
 
@@ -44,8 +54,9 @@ def run(ctx) -> None:
     from stages.camera import PinholeCamera
     from stages.flow import load_flow
     from stages.geometry import make_transform, rotation_angle, transform_points
+    from stages.masks import touches_image_border
     from stages.recording import Recording
-    from stages.registration import icp, ransac_rigid, scene_flow_correspondences, voxel_merge
+    from stages.registration import icp, ransac_rigid, scene_flow_correspondences, visible_in_depth, voxel_merge
     from stages.rest_registration import register_rest_segments
 
     p: PoseInitParams = ctx.params.pose_init
@@ -53,6 +64,7 @@ def run(ctx) -> None:
     width, height = rec.image_size
     cam = PinholeCamera(rec.K, width, height)
     T_wc = rec.T_world_cam
+    T_cw = np.linalg.inv(T_wc)
     masks_dir, flow_dir = ctx.inputs["masks"], ctx.inputs["flow"]
     kept = json.loads(ctx.inputs["frames"].read_text())["kept"]
     n = len(rec)
@@ -110,11 +122,17 @@ def run(ctx) -> None:
                 tgt, _ = cam.backproject(depth_of(t + 1), target_mask == obj + 1)
                 tgt_w = transform_points(T_wc, tgt)
                 model_w = transform_points(T, model)
+                if p.icp_visible_tolerance_m > 0:
+                    seen = visible_in_depth(cam, transform_points(T_cw @ dT @ T, model), depth_of(t + 1),
+                                            p.icp_visible_tolerance_m)
+                    if seen.sum() >= p.min_correspondences:
+                        model_w = model_w[seen]
                 T_next, fitness, _ = icp(model_w, tgt_w, dT, p.icp_distance_m, point_to_plane=p.icp_point_to_plane)
                 # ICP may slide along flat faces; the flow's correspondences pin the translation
                 c_obj = pa_w[inl].mean(axis=0)
                 slide = np.linalg.norm((T_next[:3, :3] @ c_obj + T_next[:3, 3]) - (dT[:3, :3] @ c_obj + dT[:3, 3]))
-                if fitness > 0.3 and slide < p.max_icp_slide_m:
+                whole_outline = p.icp_at_image_border or not touches_image_border(target_mask == obj + 1)
+                if fitness > 0.3 and slide < p.max_icp_slide_m and whole_outline:
                     dT = T_next
             c = pa_w.mean(axis=0)
             step_t = float(np.linalg.norm(dT[:3, :3] @ c + dT[:3, 3] - c))

@@ -132,6 +132,10 @@ class ReconstructParams:
     # 4.95 -> 5.66 deg: the default stays "nearest")
     rest_mask_source: str = "nearest"
     rest_mask_window: int = 8
+    # carry a mask touching the image border into rest frames (False: the object, resting
+    # partly out of view, gets no rest masks there; on the default scene the box's one cut view
+    # would fill 260 rest frames, three quarters of its rays, at an unregistered pose)
+    rest_mask_from_border: bool = False
     sampling: str = "foreground"  # joint phase: "foreground" (the paper's) or "uniform"
     object_fraction: float = 0.5
     eikonal_points: int = 1024  # per object per iteration, half at ray samples, half uniform in the box
@@ -187,7 +191,8 @@ def run(ctx) -> None:
             data.K, data.T_world_cam, {k + 1: T_init[i] for i, k in enumerate(object_ids)},
             {k + 1: boxes[k] for k in object_ids})
         data.labels = torch.from_numpy(R.rest_frame_labels(data.labels.numpy(), data.robot.numpy(), data.depth.numpy(),
-                                                           p.rest_mask_depth_tol_m, geometry, p.rest_mask_window))
+                                                           p.rest_mask_depth_tol_m, geometry, p.rest_mask_window,
+                                                           p.rest_mask_from_border))
     # from here on object i of the scene (in object_ids' order) has label i + 1
     data.labels = R.relabel(data.labels, object_ids)
     scene = R.build_scene(p, bg_box, [boxes[k] for k in object_ids], torch.as_tensor(T_init), twists).to(device)

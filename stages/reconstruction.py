@@ -194,7 +194,8 @@ def anchor_labels(labels: torch.Tensor, twist_index: torch.Tensor) -> torch.Tens
 
 
 def rest_frame_labels(labels: np.ndarray, robot: np.ndarray, depth: np.ndarray, depth_tol_m: float,
-                      geometry: "MaskGeometry | None" = None, window: int = 8) -> np.ndarray:
+                      geometry: "MaskGeometry | None" = None, window: int = 8,
+                      from_border: bool = True) -> np.ndarray:
     """Object masks for the frames where an object is at rest (the flow masks only cover it
     while it moves): a frame without object k's mask takes a mask of k from a nearby masked
     frame (the nearest earlier ones; before k's first motion: its first ones), since the object
@@ -206,9 +207,14 @@ def rest_frame_labels(labels: np.ndarray, robot: np.ndarray, depth: np.ndarray, 
     frame, e.g. another object's flow) are dropped, the source is the masked frame among the
     ``window`` nearest with the most pixels left (the masks shrink as a poke slows down), and
     its points are carried into the rest frame by the object's poses and projected there.
+    With ``from_border`` False, a source mask touching the image border is not carried: an
+    object resting partly out of view cannot be re-registered, and copies of its one cut view
+    in every rest frame would outweigh the frames that show it whole.
 
     labels (F, H, W) uint8 (object k = k + 1), robot (F, H, W) bool, depth (F, H, W) metres
     (0 = none) -> (F, H, W) uint8."""
+    from stages.masks import touches_image_border
+
     out = labels.copy()
     F_, H, W = labels.shape
     for k in (int(x) for x in np.unique(labels) if x > 0):
@@ -223,6 +229,8 @@ def rest_frame_labels(labels: np.ndarray, robot: np.ndarray, depth: np.ndarray, 
         for f in np.flatnonzero(area == 0):
             near = masked[masked < f][-window:] if (masked < f).any() else masked[:window]
             src = near[-1] if geometry is None else near[np.argmax(area[near])]
+            if not from_border and touches_image_border(own[src]):
+                continue
             if geometry is None or k not in geometry.boxes:
                 mask, d_src = own[src], depth[src]
             else:

@@ -97,3 +97,19 @@ def voxel_merge(model: np.ndarray, points: np.ndarray, voxel: float) -> np.ndarr
     keys = np.floor(allp / voxel).astype(np.int64)
     _, first = np.unique(keys, axis=0, return_index=True)
     return allp[np.sort(first)]
+
+
+def visible_in_depth(camera: PinholeCamera, points_cam: np.ndarray, depth: np.ndarray, tolerance: float) -> np.ndarray:
+    """Which camera-frame points (N, 3) metres the depth image (H, W) metres would show: in
+    front of the camera, inside the image, at a pixel with valid depth, and no more than
+    ``tolerance`` metres behind that pixel's depth (farther ones are hidden, by the object's
+    own front or by something in front of it). Returns a mask (N,)."""
+    p = np.asarray(points_cam, dtype=np.float64)
+    h, w = depth.shape
+    seen = p[:, 2] > 1e-6
+    uv = np.rint(camera.project(np.where(seen[:, None], p, 1.0))).astype(np.int64)
+    seen &= (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+    z_obs = np.full(len(p), np.nan)
+    z_obs[seen] = depth[uv[seen, 1], uv[seen, 0]]
+    with np.errstate(invalid="ignore"):
+        return seen & np.isfinite(z_obs) & (z_obs > 0) & (p[:, 2] <= z_obs + tolerance)

@@ -85,3 +85,65 @@ def test_accumulated_iou():
     a[:5] = True
     b[2:7] = True
     assert accumulated_iou([(a, b), (a, a)]) == pytest.approx((30 + 50) / (70 + 50))
+
+
+def _sphere_depth(camera, centre, radius):
+    """Depth image (H, W) metres of a sphere seen by ``camera`` (camera frame), NaN off it."""
+    u, v = np.meshgrid(np.arange(camera.width), np.arange(camera.height))
+    d = camera.backproject_pixels(np.stack([u.ravel(), v.ravel()], 1), np.ones(u.size))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    b = d @ centre
+    disc = b ** 2 - (centre @ centre - radius ** 2)
+    with np.errstate(invalid="ignore"):
+        s = b - np.sqrt(disc)
+    z = np.where(disc > 0, s * d[:, 2], np.nan)
+    return z.reshape(u.shape)
+
+
+def test_visible_in_depth_keeps_the_front_of_a_sphere_and_drops_what_is_hidden():
+    from stages.camera import PinholeCamera
+    from stages.registration import visible_in_depth
+
+    cam = PinholeCamera.from_fov(160, 120, 150.0)
+    centre, radius = np.array([0.0, 0.0, 0.5]), 0.05
+    depth = _sphere_depth(cam, centre, radius)
+    rng = np.random.default_rng(0)
+    normals = rng.normal(size=(4000, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    points = centre + radius * normals
+    facing = -(normals * points).sum(1) / np.linalg.norm(points, axis=1)  # cos(normal, towards camera)
+    seen = visible_in_depth(cam, points, depth, 0.005)
+    assert seen[facing > 0.5].all()  # the front, away from the silhouette (pixels are 3 mm wide)
+    assert not seen[facing < -0.1].any()  # the back is 1-10 cm behind the front
+    # a plate in front of the left half (a pusher) hides the sphere there; no depth hides too
+    occluded = depth.copy()
+    occluded[:, :80] = 0.3
+    occluded[:10] = np.nan
+    seen_occ = visible_in_depth(cam, points, occluded, 0.005)
+    uv = cam.project(points)
+    assert not seen_occ[uv[:, 0] < 79.5].any()
+    assert seen_occ[(uv[:, 0] > 80.5) & (uv[:, 1] > 10.5) & (facing > 0.5)].all()
+    # outside the image or behind the camera: not seen
+    assert not visible_in_depth(cam, np.array([[1.0, 0.0, 0.5], [0.0, 0.0, -0.5]]), depth, 0.005).any()
+
+
+def test_object_components_keep_the_object_where_it_was_not_the_largest_flow_elsewhere():
+    from stages.masks import object_components
+
+    moving = np.zeros((100, 160), bool)
+    moving[40:60, 10:30] = True  # the object, sliding out of the image on the left
+    moving[20:70, 100:150] = True  # something larger far away, moving at the arm's edge
+    last = np.zeros_like(moving)
+    last[40:60, 14:34] = True  # where the object was in the previous frame
+    ours = object_components(moving, last, min_component_px=20, max_jump_px=40)
+    assert ours[50, 20] and not ours[:, 90:].any()
+    # the object has left: nothing near its last mask moves, so it gets no mask at all
+    gone = moving.copy()
+    gone[:, :40] = False
+    assert not object_components(gone, last, 20, 40).any()
+    # with no last mask (its first poke), or the rule off, the largest component is the object
+    assert object_components(gone, None, 20, 40)[40, 120]
+    both = object_components(moving, last, 20, 0)
+    assert both[50, 20] and both[40, 120]
+    # components under min_component_px are dropped
+    assert not object_components(moving, None, 3000, 40).any()

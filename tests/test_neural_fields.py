@@ -121,6 +121,18 @@ def test_rest_frame_labels_carry_the_last_moving_mask():
     assert np.array_equal(out[labels > 0], labels[labels > 0])  # moving frames unchanged
 
 
+def test_rest_frame_labels_do_not_carry_a_mask_cut_by_the_image_border():
+    labels = np.zeros((4, 6, 6), np.uint8)
+    labels[0, 2:4, 2:4] = 1  # object 1 moves inside the image
+    labels[2, 4:, 2:4] = 1  # ... then rests partly out of view at the bottom edge
+    robot = np.zeros((4, 6, 6), bool)
+    depth = np.ones((4, 6, 6), np.float32)
+    out = rest_frame_labels(labels, robot, depth, 0.02, from_border=False)
+    assert (out[1] == labels[0]).all()  # a whole view is carried
+    assert not out[3].any()  # the cut one is not
+    assert (rest_frame_labels(labels, robot, depth, 0.02)[3] == labels[2]).all()
+
+
 def test_grid_lookup_split_over_threads_is_the_single_call():
     from stages.neural_fields import grid_lookup
 
