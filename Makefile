@@ -6,7 +6,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 POKE   := $(BIN)/poke
 
-.PHONY: setup test test-fast reconstruct status bench bench-discovery bench-recon ablation clean-venv
+.PHONY: setup test test-fast reconstruct status bench bench-discovery bench-recon bench-seeds ablation clean-venv
 
 setup: $(STAMP)
 
@@ -36,6 +36,9 @@ bench-discovery: setup
 
 bench-recon: setup
 	$(BIN)/python bench/recon_speed.py $(ARGS)
+
+bench-seeds: setup
+	$(BIN)/python bench/seed_spread.py $(ARGS)
 
 ablation: setup
 	@$(BIN)/python bench/ablation.py $(ARGS)
