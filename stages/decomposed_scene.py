@@ -86,7 +86,9 @@ class DecomposedScene(nn.Module):
 
         Returns composite()'s dict plus, per object, the samples inside its box (for the
         sparsity and Eikonal losses): ``object_samples`` = [(ray index (M,), t (M,),
-        density (M,), object-frame points (M, 3), sample index (M,))]."""
+        density (M,), object-frame points (M, 3), sample index (M,), interval (M,))], the
+        interval being the ray length (m) from the sample to the next one or to where the
+        ray leaves the object's box, whichever is nearer."""
         R = origins.shape[0]
         norms = dirs.norm(dim=-1)
         bg = self.background
@@ -153,7 +155,10 @@ class DecomposedScene(nn.Module):
             _, s_k, c_k = obj(xo, vd)
             sigmas[k + 1][ray_i, samp_i] = s_k
             colours[k + 1][ray_i, samp_i] = torch.ones_like(c_k) if object_colour_one else c_k
-            object_samples.append((ray_i, t[ray_i, samp_i], s_k, xo, samp_i))
+            t_i = t[ray_i, samp_i]
+            t_next = torch.cat([t[:, 1:], t[:, -1:]], -1)[ray_i, samp_i]
+            interval = (torch.minimum(t_next, tf[ray_i]) - t_i).clamp_min(0) * norms[ray_i]
+            object_samples.append((ray_i, t_i, s_k, xo, samp_i, interval))
         out = composite(t, norms, sigmas, colours)
         out["object_samples"] = object_samples
         out["t"] = t

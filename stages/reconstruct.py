@@ -80,6 +80,10 @@ class LossWeights:
     # samples up to this far (m) behind z_m are not penalised: an object's unobserved bottom
     # on the table (0 = the paper's; at 0 the loss lifted the bottoms by 1.5-3.5 cm)
     sparsity_behind_band_m: float = 0.02
+    # each sample's term is weighted by its interval over this spacing (m): the paper's 192
+    # uniform samples over 3 paper units (1.2 m) are 6.25 mm apart, ours inside an object's box
+    # 2-3 mm, so an unweighted sum was 2-3x the paper's loss per unit length (0 = unweighted)
+    sparsity_sample_spacing_m: float = 0.00625
     pose_smoothness: float = 0.005  # L1 between consecutive frames' pose corrections
     # |SDF| at the measured surface points inside each object's mask, truncated at
     # surface_truncation_m (paper units like the depth term; 0 = the paper's, which has none):

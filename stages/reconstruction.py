@@ -383,7 +383,7 @@ def training_losses(scene: DecomposedScene, out: dict, batch: dict, p, phase: st
         for k, samples in enumerate(out["object_samples"]):
             if samples is None:
                 continue
-            ray_i, t, sigma, xo, samp_i = samples
+            ray_i, t, sigma, xo, samp_i, interval = samples
             z_m = batch[z_key][ray_i]
             w_sp = sparsity_weight(z_m, t, decay)
             if w.sparsity_visible_only:
@@ -396,6 +396,11 @@ def training_losses(scene: DecomposedScene, out: dict, batch: dict, p, phase: st
                 # z_m: nothing in the images holds it there, so the loss would lift it
                 band = (z_m > 0) & (t >= z_m) & (t < z_m + w.sparsity_behind_band_m)
                 w_sp = torch.where(band, torch.zeros_like(w_sp), w_sp)
+            if w.sparsity_sample_spacing_m > 0:
+                # a sum over samples grows with their density: each sample stands for its
+                # interval, in units of the paper's uniform spacing, so the loss per unit
+                # length is the paper's whatever the sampler
+                w_sp = w_sp * interval / w.sparsity_sample_spacing_m
             sparsity = sparsity + (w_sp * (1 - torch.exp(-sigma / units))).sum() * (1024.0 / n_rays)
             obj = scene.objects[k]
             n = p.eikonal_points // 2

@@ -271,7 +271,8 @@ def test_sparsity_spares_the_band_just_behind_the_background_surface():
                         torch.eye(4, dtype=torch.float64)[None, None].expand(1, 1, 4, 4).clone())
     # one ray, z_m = 1 m; samples 1 cm and 5 cm behind it, seen through (transmittance 1)
     t = torch.tensor([1.01, 1.05])
-    samples = (torch.zeros(2, dtype=torch.long), t, torch.full((2,), 500.0), torch.zeros(2, 3), torch.arange(2))
+    samples = (torch.zeros(2, dtype=torch.long), t, torch.full((2,), 500.0), torch.zeros(2, 3), torch.arange(2),
+               torch.full((2,), p.losses.sparsity_sample_spacing_m))
     out = {"rgb": torch.zeros(1, 3), "depth": torch.ones(1), "object_samples": [samples],
            "transmittance": torch.ones(1, 2)}
     batch = {"rgb": torch.zeros(1, 3), "depth": torch.ones(1), "z_max": torch.ones(1), "z_support": torch.ones(1)}
@@ -284,6 +285,40 @@ def test_sparsity_spares_the_band_just_behind_the_background_surface():
     per_sample = (1 - math.exp(-500.0 / 2.5)) * 1024
     assert sparsity(0.0) == pytest.approx(2 * per_sample, rel=1e-5)  # the paper's: both count fully
     assert sparsity(0.02) == pytest.approx(per_sample, rel=1e-5)  # only the one beyond the 2 cm band
+
+
+def test_sparsity_per_unit_length_does_not_depend_on_how_densely_the_ray_is_sampled():
+    """The same empty stretch of ray, sampled 4 or 16 times: with sample-interval weighting the
+    loss is the same (and that of the paper's spacing); unweighted, it grows with the count."""
+    from dataclasses import replace
+
+    from stages.decomposed_scene import DecomposedScene
+    from stages.reconstruct import ReconstructParams, SampleCounts
+    from stages.reconstruction import build_scene, training_losses
+
+    p = ReconstructParams(losses=replace(ReconstructParams().losses, sparsity_behind_band_m=0.0,
+                                         sparsity_visible_only=False))
+    scene = build_scene(p, ([-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]), [([-0.1] * 3, [0.1] * 3)],
+                        torch.eye(4, dtype=torch.float64)[None, None].expand(1, 1, 4, 4).clone())
+    assert isinstance(scene, DecomposedScene)
+    o = torch.tensor([[0.0, 0.0, -0.5]])
+    d = torch.tensor([[0.0, 0.0, 1.0]])
+    batch = {"rgb": torch.zeros(1, 3), "depth": torch.zeros(1), "z_max": torch.zeros(1), "z_support": torch.zeros(1)}
+
+    def sparsity(n_samples, spacing_m):
+        counts = SampleCounts(background=4, near_depth=0, object=n_samples)
+        g = torch.Generator().manual_seed(0)
+        with torch.no_grad():
+            out = scene.render(o, d, torch.zeros(1, dtype=torch.long), counts, generator=g, jitter=False)
+        ray_i, t, sigma, xo, samp_i, interval = out["object_samples"][0]
+        assert float(interval.sum()) == pytest.approx(0.2, abs=0.2 / n_samples + 1e-6)  # the box's 20 cm
+        q = replace(p, losses=replace(p.losses, sparsity_sample_spacing_m=spacing_m))
+        return float(training_losses(scene, out, batch, q, "joint", g)["sparsity"])
+
+    weighted = [sparsity(n, 0.00625) for n in (16, 64)]
+    assert weighted[0] > 0 and weighted[1] == pytest.approx(weighted[0], rel=0.1)
+    unweighted = [sparsity(n, 0.0) for n in (16, 64)]
+    assert unweighted[1] == pytest.approx(4 * unweighted[0], rel=0.1)
 
 
 def test_a_fixed_small_beta_renders_the_surface_silhouette():

@@ -17,6 +17,8 @@ reconstruct:
     colour_layers: 4
     activation: softplus
     beta_init_m: 0.04  # VolSDF's 0.1 in its unit sphere, for a scene of about 0.4 m
+  losses:
+    sparsity_sample_spacing_m: 0.0  # the paper's sum over its uniform samples, unweighted
   background_field:
     encoding: frequency
     frequencies: 10
