@@ -3,6 +3,13 @@
 Marching cubes of the SDF over the object's box at ``voxel_m``, small disconnected pieces
 removed (pymeshlab), vertex colours = the radiance averaged over the viewing directions of
 the input frames (the paper). PLY and GLB in the object frame, a turntable preview each.
+
+Not in the paper: the SDF is cut by the support plane (``clip_at_support_plane``). At the first
+kept frame, which defines the object frame, the object stood on the table, so none of it lies
+below the table plane there. The cameras never see an object's underside, and the sparsity
+loss spares a band just below the table (``reconstruct.losses.sparsity_behind_band_m``), so
+without the cut each bottom closes wherever the SDF happens to: on the default scene, the
+box's bottom closed 1 cm below the table.
 """
 
 from __future__ import annotations
@@ -18,6 +25,9 @@ class MeshParams:
     min_component_fraction: float = 0.1  # pieces smaller than this share of the largest's diagonal go
     colour_views: int = 32  # viewing directions (input frames) averaged for the vertex colours
     turntable_views: int = 8
+    # cut the SDF at the table plane (proposals' plane.json) as it lies in the object frame at
+    # the first kept frame: nothing of an object standing on the table is below it
+    clip_at_support_plane: bool = True
 
 
 def viewing_directions(T_world_object, centre_object, cam_position, count: int):
@@ -34,12 +44,25 @@ def viewing_directions(T_world_object, centre_object, cam_position, count: int):
     return np.array(out)
 
 
+def support_plane_in_object_frame(T_world_object, normal_world, offset_world: float):
+    """The world plane n.x + offset = 0 as (unit normal (3,), offset m) in the object frame of
+    the pose T_world_object (4, 4): n_o = R^T n, offset_o = n.p + offset."""
+    import numpy as np
+
+    T = np.asarray(T_world_object, dtype=np.float64)
+    n = np.asarray(normal_world, dtype=np.float64)
+    n = n / np.linalg.norm(n)
+    return T[:3, :3].T @ n, float(n @ T[:3, 3] + offset_world)
+
+
 def run(ctx) -> None:
     import numpy as np
     import torch
 
-    from stages.mesh_extraction import (average_radiance_colours, extract_isosurface, remove_small_components,
-                                        render_turntable, save_mesh)
+    import json
+
+    from stages.mesh_extraction import (above_plane, average_radiance_colours, extract_isosurface,
+                                        remove_small_components, render_turntable, save_mesh)
     from stages.reconstruction import load_scene
 
     p: MeshParams = ctx.params.mesh
@@ -47,6 +70,7 @@ def run(ctx) -> None:
     cam = np.array(meta["T_world_cam"])[:3, 3]
     with torch.no_grad():
         poses = scene.object_poses().double().numpy()  # (K, F, 4, 4), kept frames
+    plane = json.loads((ctx.inputs["proposals"] / "plane.json").read_text())
     out = ctx.outputs["meshes"]
     out.mkdir()
     stats = {}
@@ -63,6 +87,9 @@ def run(ctx) -> None:
                 return obj(torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32)),
                            torch.from_numpy(np.ascontiguousarray(d, dtype=np.float32)))[2].numpy()
 
+        if p.clip_at_support_plane:
+            normal, offset = support_plane_in_object_frame(poses[k][0], plane["normal"], plane["offset"])
+            sdf = above_plane(sdf, normal, offset)
         mesh = extract_isosurface(sdf, lo, hi, p.voxel_m, progress=ctx.progress)
         if mesh is None or len(mesh.faces) == 0:
             ctx.log.warning("object %s: its SDF has no zero level set in its box: no mesh", oid)
@@ -85,7 +112,7 @@ def run(ctx) -> None:
 STAGE = Stage(
     name="mesh",
     run=run,
-    inputs={"checkpoints": "reconstruct.checkpoints"},
+    inputs={"checkpoints": "reconstruct.checkpoints", "proposals": "proposals.proposals"},
     params={"mesh": MeshParams},
     outputs={"meshes": "meshes"},
     description="per-object meshes (marching cubes of the VolSDF, cleaned, radiance-coloured; PLY + GLB + turntable)",

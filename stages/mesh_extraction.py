@@ -42,6 +42,20 @@ def _grid_shape(bounds_min: np.ndarray, bounds_max: np.ndarray, voxel_m: float) 
     return tuple(int(n) for n in np.maximum(counts, 2))
 
 
+def above_plane(sdf_fn: SdfFn, normal, offset: float) -> SdfFn:
+    """The signed distance of the shape ``sdf_fn`` cut by the plane n.x + offset = 0, keeping
+    the side the unit ``normal`` points to: max(sdf, -(n.x + offset)). Its zero level set is the
+    exact intersection (the value is a bound of the distance, not the distance, near the cut)."""
+    n = np.asarray(normal, dtype=np.float64).reshape(3)
+    n = n / np.linalg.norm(n)
+
+    def clipped(points: np.ndarray) -> np.ndarray:
+        height = points @ n.astype(points.dtype) + offset
+        return np.maximum(_as_numpy(sdf_fn(points)), -height)
+
+    return clipped
+
+
 def extract_isosurface(sdf_fn: SdfFn, bounds_min, bounds_max, voxel_m: float,
                        chunk: int = 2**18, progress=None) -> trimesh.Trimesh | None:
     """Zero level set of a signed distance function, by marching cubes on a regular grid.

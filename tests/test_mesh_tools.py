@@ -11,6 +11,7 @@ from PIL import Image
 
 from stages.mesh_extraction import (
     average_radiance_colours,
+    above_plane,
     extract_isosurface,
     remove_small_components,
     render_turntable,
@@ -138,6 +139,36 @@ def test_isosurface_of_a_box():
     assert np.abs(sdf(mesh.vertices.astype(np.float32))).max() < VOXEL
     assert mesh.volume == pytest.approx(8 * np.prod(half), rel=0.03)
     check_outward(mesh, centre)
+
+
+def test_a_sphere_cut_by_a_tilted_plane_keeps_the_cap_above_it_closed():
+    centre, h = np.array([0.005, 0.0, 0.0]), 0.012  # the plane passes h below the centre
+    n = np.array([0.3, -0.2, 1.0]) / np.linalg.norm([0.3, -0.2, 1.0])
+    offset = -float(n @ centre) + h  # n.x + offset = 0 at distance h below the centre, along -n
+    mesh = extract_isosurface(above_plane(sphere_sdf(centre, RADIUS), n, offset),
+                              [-0.06, -0.06, -0.06], [0.08, 0.06, 0.06], VOXEL)
+    height = mesh.vertices @ n + offset
+    assert height.min() > -VOXEL and height.min() < VOXEL  # flat on the plane, nothing below
+    assert mesh.is_watertight
+    cap = RADIUS + h  # the kept cap's height
+    assert mesh.volume == pytest.approx(np.pi * cap**2 * (3 * RADIUS - cap) / 3, rel=0.03)
+    on_plane = np.abs(height) < VOXEL / 2
+    cut_radius = np.sqrt(RADIUS**2 - h**2)
+    assert np.linalg.norm(mesh.vertices[on_plane] - (centre - h * n), axis=1).max() == pytest.approx(cut_radius, abs=VOXEL)
+
+
+def test_the_support_plane_moves_into_the_object_frame():
+    from stages.geometry import rotvec_to_matrix
+    from stages.mesh import support_plane_in_object_frame
+
+    T = np.eye(4)
+    T[:3, :3] = rotvec_to_matrix(np.array([0.4, -0.3, 1.2]))
+    T[:3, 3] = [0.5, -0.2, 0.03]
+    n_w, d_w = np.array([0.0, 0.0, 1.0]), -0.01  # the table z = 1 cm
+    n_o, d_o = support_plane_in_object_frame(T, n_w, d_w)
+    x_o = np.array([[0.02, -0.01, 0.05], [-0.1, 0.2, 0.0]])
+    x_w = x_o @ T[:3, :3].T + T[:3, 3]
+    assert np.allclose(x_o @ n_o + d_o, x_w @ n_w + d_w)  # the same heights above the table
 
 
 def test_isosurface_is_none_without_a_surface():
