@@ -109,7 +109,10 @@ class Schedule:
     lr_grid: float = 0.02  # grid features
     lr_network: float = 0.002  # MLP weights and beta
     lr_poses: float = 0.001  # translation part of the twists, m per step (5e-3 was tried: unstable, up to 24 cm off)
-    lr_pose_rotation: float = 0.001  # rotation part, rad per step (0.005 tried: box 5.2 -> 4.6 deg, cat 5.1 -> 5.4)
+    # rotation part, rad per step. 3e-4: over seeds 0-2 of the default scene the rotation means
+    # fell from 1.33 / 1.33 / 0.84 deg (box / duck / cat) at 1e-3 to 1.17 / 1.20 / 0.61, the
+    # duck's and the cat's maxima rose from 5.9 / 4.2 to 6.2 / 5.0 (the init's: 6.5 / 5.7)
+    lr_pose_rotation: float = 0.0003
     lr_decay: float = 0.1  # each phase's learning rates decay exponentially to this share
     # > 0: a wall-clock budget for the whole training, shared among the phases in proportion
     # to their iterations (bench/recon_speed.py); the result then depends on the machine

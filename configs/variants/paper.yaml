@@ -31,3 +31,4 @@ reconstruct:
     joint_iterations: 50000
     lr_network: 0.0005
     lr_poses: 0.001
+    lr_pose_rotation: 0.001
