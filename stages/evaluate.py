@@ -11,6 +11,11 @@ to the ground-truth object their initial masks overlap most. Per object:
 - the MaskFusion-like baseline (``baseline_tsdf``, the "MF" rows): its pose tracks and
   TSDF mesh scored the same way; its masks are the initial masks it was given;
 - discovery: movable objects found, immovable proposals pruned.
+Not in the paper: each pose figure is also given over the frames in which the object is in
+view (``*_in_view``; the true segmentation shows at least ``in_view_fraction`` of the object's
+largest pixel count over the kept frames). An object pushed out of the image, or hidden
+behind the arm, leaves nothing to track, and its error in those frames says so little about
+the method that the table prints both.
 ``tables/init.md`` and ``tables/reconstruction.md`` (+ ``.csv``) print them like the paper's
 Tables I and II.
 """
@@ -26,6 +31,9 @@ from pipeline import Stage
 class EvaluateParams:
     min_match_overlap: float = 0.3  # share of an object's mask pixels on the matched true object
     mesh_seed: int = 0
+    # a frame shows an object "in view" when its true segmentation holds at least this share
+    # of the object's largest pixel count over the kept frames
+    in_view_fraction: float = 0.5
 
 
 def match_objects(ours: dict, seg: dict, label_of_name: dict, object_ids, min_overlap: float, log) -> dict:
@@ -57,10 +65,32 @@ def per_frame_pose_errors(track, gt_poses, name: str, kept):
                                 [np.array(gt_poses[t]["T_world_object"][name]) for t in kept])
 
 
-def pose_error_summary(rot, trans) -> dict:
-    """Mean and max of per-frame rotation (deg) and translation (cm) errors (F,) each."""
-    return {"rot_mean_deg": round(float(rot.mean()), 3), "rot_max_deg": round(float(rot.max()), 3),
-            "trans_mean_cm": round(float(trans.mean()), 3), "trans_max_cm": round(float(trans.max()), 3)}
+def pose_error_summary(rot, trans, in_view=None) -> dict:
+    """Mean and max of per-frame rotation (deg) and translation (cm) errors (F,) each; with
+    ``in_view`` (F,) bool, the same over those frames too (``*_in_view``, None where there is
+    none) and their count (``in_view_frames``)."""
+    import numpy as np
+
+    out = {"rot_mean_deg": round(float(rot.mean()), 3), "rot_max_deg": round(float(rot.max()), 3),
+           "trans_mean_cm": round(float(trans.mean()), 3), "trans_max_cm": round(float(trans.max()), 3)}
+    if in_view is not None:
+        sel = np.asarray(in_view, dtype=bool)
+        for key, v in (("rot_mean_deg", rot), ("rot_max_deg", rot), ("trans_mean_cm", trans), ("trans_max_cm", trans)):
+            agg = np.mean if "mean" in key else np.max
+            out[f"{key}_in_view"] = round(float(agg(v[sel])), 3) if sel.any() else None
+        out["in_view_frames"] = int(sel.sum())
+    return out
+
+
+def in_view_frames(pixel_counts, fraction: float):
+    """Which frames show an object in view: its true pixel count (F,) at least ``fraction`` of
+    its largest over those frames -> (F,) bool (all False for an object never seen)."""
+    import numpy as np
+
+    counts = np.asarray(pixel_counts, dtype=np.float64)
+    if counts.size == 0 or counts.max() <= 0:
+        return np.zeros(counts.shape, dtype=bool)
+    return counts >= fraction * counts.max()
 
 
 def run(ctx) -> None:
@@ -105,14 +135,16 @@ def run(ctx) -> None:
     for obj, name in names.items():
         k, lab = obj + 1, label_of_name[name]
         frames = [t for t in kept if (ours[t] == k).any()]
-        curves[name] = errors = {method: per_frame_pose_errors(track[obj], gt_poses, name, kept)
-                                 for method, track in (("init", init), ("MF", mf_poses), ("ours", refined)) if obj in track}
+        errors = {method: per_frame_pose_errors(track[obj], gt_poses, name, kept)
+                  for method, track in (("init", init), ("MF", mf_poses), ("ours", refined)) if obj in track}
+        view = in_view_frames([int((seg[t] == lab).sum()) for t in kept], p.in_view_fraction)
+        curves[name] = (errors, view)
         init_results[name] = {"proposal": obj, "mask_iou": round(accumulated_iou((ours[t] == k, seg[t] == lab) for t in frames), 4),
-                              "mask_frames": len(frames), **pose_error_summary(*errors["init"])}
-        r = {"proposal": obj, **pose_error_summary(*errors["ours"]),
+                              "mask_frames": len(frames), **pose_error_summary(*errors["init"], view)}
+        r = {"proposal": obj, **pose_error_summary(*errors["ours"], view),
              **geometry(ctx.inputs["meshes"] / f"object_{obj}.ply", refined[obj], name)}
         if obj in mf_poses:
-            mf_results[name] = {"proposal": obj, **pose_error_summary(*errors["MF"]),
+            mf_results[name] = {"proposal": obj, **pose_error_summary(*errors["MF"], view),
                                 **geometry(ctx.inputs["mf_meshes"] / f"object_{obj}.ply", mf_poses[obj], name),
                                 "mask_iou": init_results[name]["mask_iou"]}
         r["mask_iou"] = round(accumulated_iou((rendered[t] == k, seg[t] == lab) for t in rendered), 4)
@@ -127,7 +159,7 @@ def run(ctx) -> None:
                  "immovable": len(immovable)}
     tables = ctx.outputs["tables"]
     tables.mkdir()
-    write_tables(tables, init_results, results, discovery, mf_results)
+    write_tables(tables, init_results, results, discovery, mf_results, p.in_view_fraction, len(kept))
     plot_pose_errors(curves, kept, tables / "pose_errors.png")
     ctx.metrics["init"] = {"objects": init_results}
     ctx.metrics["mf"] = {"objects": mf_results}
@@ -138,7 +170,8 @@ def run(ctx) -> None:
 
 def plot_pose_errors(curves: dict, kept: list[int], path) -> None:
     """``pose_errors.png``: per object (rows), rotation (deg) and translation (cm) error against
-    the frame index for each method; ``curves`` {object: {method: (rot (F,), trans (F,))}}."""
+    the frame index for each method, the frames where the object is out of view shaded;
+    ``curves`` {object: ({method: (rot (F,), trans (F,))}, in view (F,) bool)}."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -147,12 +180,17 @@ def plot_pose_errors(curves: dict, kept: list[int], path) -> None:
     if not curves:
         return
     fig, axes = plt.subplots(len(curves), 2, figsize=(11, 2.6 * len(curves)), squeeze=False)
-    for row, (name, methods) in zip(axes, curves.items()):
+    for row, (name, (methods, view)) in zip(axes, curves.items()):
         for method, (rot, trans) in methods.items():
             row[0].plot(kept, rot, label=method, lw=1)
             row[1].plot(kept, trans, label=method, lw=1)
+        for start, stop in out_of_view_spans(kept, view):
+            for ax in row:
+                ax.axvspan(start, stop, color="0.9", lw=0, zorder=0)
         row[0].set_ylabel(f"{name}\nrotation error (deg)")
         row[1].set_ylabel("translation error (cm)")
+        if not all(view):
+            row[0].plot([], [], color="0.85", lw=6, label="out of view")
         row[0].legend(fontsize=8)
     for ax in axes[-1]:
         ax.set_xlabel("frame")
@@ -161,11 +199,25 @@ def plot_pose_errors(curves: dict, kept: list[int], path) -> None:
     plt.close(fig)
 
 
+def out_of_view_spans(kept: list[int], view) -> list[tuple[float, float]]:
+    """(first frame - 0.5, last frame + 0.5) of each run of consecutive kept frames whose
+    ``view`` (F,) bool is False."""
+    spans, start = [], None
+    for i, (t, seen) in enumerate(zip(kept, view)):
+        if not seen and start is None:
+            start = t - 0.5
+        if start is not None and (seen or i == len(kept) - 1):
+            spans.append((start, (t if not seen else kept[i - 1]) + 0.5))
+            start = None
+    return spans
+
+
 def _f(v, fmt):
     return "—" if v is None else format(v, fmt)
 
 
-def write_tables(tables, init_results: dict, results: dict, discovery: dict, mf_results: dict | None = None) -> None:
+def write_tables(tables, init_results: dict, results: dict, discovery: dict, mf_results: dict | None = None,
+                 in_view_fraction: float = 0.5, kept_frames: int | None = None) -> None:
     mf_results = mf_results or {}
     rows = ["| object | mask IoU | rotation mean / max (deg) | translation mean / max (cm) |", "|---|---|---|---|"]
     for name, r in init_results.items():
@@ -176,16 +228,30 @@ def write_tables(tables, init_results: dict, results: dict, discovery: dict, mf_
     lines = ["Table I: object pose errors over the kept frames (relative to the first frame)", "",
              "| object | method | rotation mean / max (deg) | translation mean / max (cm) |", "|---|---|---|---|"]
     csv = ["object,method,rot_mean_deg,rot_max_deg,trans_mean_cm,trans_max_cm,chamfer,fscore,normal_consistency,mask_iou"]
+    def rows_of(name):
+        return ([("init", init_results[name])] + ([("MF", mf_results[name])] if name in mf_results else [])
+                + [("ours", results[name])])
+
     for name, r in results.items():
         i = init_results[name]
-        rows_of = [("init", i)] + ([("MF", mf_results[name])] if name in mf_results else []) + [("ours", r)]
-        for method, x in rows_of:
+        for method, x in rows_of(name):
             lines.append(f"| {name} | {method} | {x['rot_mean_deg']:.2f} / {x['rot_max_deg']:.2f} | "
                          f"{x['trans_mean_cm']:.2f} / {x['trans_max_cm']:.2f} |")
         csv.append(f"{name},init,{i['rot_mean_deg']},{i['rot_max_deg']},{i['trans_mean_cm']},{i['trans_max_cm']},,,,{i['mask_iou']}")
-        for method, x in rows_of[1:]:
+        for method, x in rows_of(name)[1:]:
             csv.append(f"{name},{method},{x['rot_mean_deg']},{x['rot_max_deg']},{x['trans_mean_cm']},{x['trans_max_cm']},"
                        f"{x.get('chamfer')},{x.get('fscore')},{x.get('normal_consistency')},{x['mask_iou']}")
+    if any("in_view_frames" in r for r in results.values()):
+        of = f" of {kept_frames}" if kept_frames else ""
+        lines += ["", f"Table I, in view: the same over the frames where at least {in_view_fraction:.0%} of the object "
+                      "is in view (its largest true pixel count over the kept frames)", "",
+                  "| object | frames in view | method | rotation mean / max (deg) | translation mean / max (cm) |",
+                  "|---|---|---|---|---|"]
+        for name in results:
+            for method, x in rows_of(name):
+                lines.append(f"| {name} | {x['in_view_frames']}{of} | {method} | {_f(x['rot_mean_deg_in_view'], '.2f')} / "
+                             f"{_f(x['rot_max_deg_in_view'], '.2f')} | {_f(x['trans_mean_cm_in_view'], '.2f')} / "
+                             f"{_f(x['trans_max_cm_in_view'], '.2f')} |")
     lines += ["", "Table II: geometry and segmentation (C.D. x1000 m², F-score at 1 cm, N.C.; mask IoU: MF = the initial "
                   "flow masks it was given, ours = rendered)", "",
               "| object | method | C.D. | F-score | N.C. | mask IoU |", "|---|---|---|---|---|---|"]

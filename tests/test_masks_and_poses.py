@@ -79,6 +79,28 @@ def test_relative_pose_errors_ignore_where_each_side_puts_its_origin():
     assert rot[2] == pytest.approx(5.0, abs=1e-6) and rot[[0, 1, 3, 4]].max() < 1e-6
 
 
+def test_pose_errors_in_view_are_summarised_over_the_frames_that_show_the_object():
+    from stages.evaluate import in_view_frames, out_of_view_spans, pose_error_summary
+
+    # an object seen whole, then pushed out of the image: 1000 px, then 300, 40, 0
+    view = in_view_frames([900, 1000, 700, 300, 40, 0], 0.5)
+    assert view.tolist() == [True, True, True, False, False, False]
+    assert not in_view_frames([0, 0], 0.5).any()
+    rot = np.array([0.5, 1.0, 1.5, 4.0, 6.0, 8.0])
+    trans = np.array([0.1, 0.2, 0.3, 1.0, 1.5, 2.0])
+    s = pose_error_summary(rot, trans, view)
+    assert s["rot_mean_deg"] == pytest.approx(rot.mean(), abs=1e-3) and s["trans_max_cm"] == 2.0
+    assert s["rot_mean_deg_in_view"] == pytest.approx(1.0) and s["rot_max_deg_in_view"] == 1.5
+    assert s["trans_mean_cm_in_view"] == pytest.approx(0.2) and s["trans_max_cm_in_view"] == 0.3
+    assert s["in_view_frames"] == 3
+    never = pose_error_summary(rot, trans, np.zeros(6, bool))
+    assert never["trans_mean_cm_in_view"] is None and never["in_view_frames"] == 0
+    assert "in_view_frames" not in pose_error_summary(rot, trans)
+    # the plot shades each run of out-of-view kept frames as one span
+    assert out_of_view_spans([0, 1, 2, 5, 6, 9], [True, False, False, True, False, False]) == [(0.5, 2.5), (5.5, 9.5)]
+    assert out_of_view_spans([0, 1], [True, True]) == []
+
+
 def test_accumulated_iou():
     a = np.zeros((10, 10), bool)
     b = np.zeros((10, 10), bool)

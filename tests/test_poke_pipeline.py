@@ -252,3 +252,6 @@ def test_tiny_reconstruction_learns_and_its_mesh_lies_on_the_box(tiny_store):
     assert ev["discovery"] == {"movable_found": 1, "movable": 1, "immovable_pruned": 0, "immovable": 0}
     table = (Path(_show(tiny_store, "evaluate")["path"]) / "tables" / "reconstruction.md").read_text()
     assert "| box | ours |" in table and "Table II" in table
+    # the tiny scene's box stays in view: every kept frame counts, and the in-view figures are the figures
+    assert box["in_view_frames"] == _show(tiny_store, "frames")["metrics"]["kept"]
+    assert box["trans_mean_cm_in_view"] == box["trans_mean_cm"] and "Table I, in view" in table
