@@ -104,9 +104,9 @@ def main() -> int:
     print("|---|---|---|---|---|")
     for r in rows:
         if "error" in r:
-            print(f"| {r['variant']} | {r['budget_s'] / 60:.0f} | failed: {r['error']} | | |")
+            print(f"| {r['variant']} | {r['budget_s'] / 60:g} | failed: {r['error']} | | |")
         else:
-            print(f"| {r['variant']} | {r['budget_s'] / 60:.0f} | {r['iterations']} | {r['mean_fscore']:.3f} | {r['mean_rot_deg']:.2f} |")
+            print(f"| {r['variant']} | {r['budget_s'] / 60:g} | {r['iterations']} | {r['mean_fscore']:.3f} | {r['mean_rot_deg']:.2f} |")
     print(f"\ntime to mean F-score 0.9: {summary}; ratio paper/default: {ratio if ratio else 'not measurable'}")
     return 0
 
