@@ -75,9 +75,8 @@ def pose_error_summary(rot, trans, in_view=None) -> dict:
            "trans_mean_cm": round(float(trans.mean()), 3), "trans_max_cm": round(float(trans.max()), 3)}
     if in_view is not None:
         sel = np.asarray(in_view, dtype=bool)
-        for key, v in (("rot_mean_deg", rot), ("rot_max_deg", rot), ("trans_mean_cm", trans), ("trans_max_cm", trans)):
-            agg = np.mean if "mean" in key else np.max
-            out[f"{key}_in_view"] = round(float(agg(v[sel])), 3) if sel.any() else None
+        seen = pose_error_summary(rot[sel], trans[sel]) if sel.any() else dict.fromkeys(out)
+        out.update({f"{key}_in_view": v for key, v in seen.items()})
         out["in_view_frames"] = int(sel.sum())
     return out
 

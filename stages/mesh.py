@@ -56,10 +56,10 @@ def support_plane_in_object_frame(T_world_object, normal_world, offset_world: fl
 
 
 def run(ctx) -> None:
+    import json
+
     import numpy as np
     import torch
-
-    import json
 
     from stages.mesh_extraction import (above_plane, average_radiance_colours, extract_isosurface,
                                         remove_small_components, render_turntable, save_mesh)
