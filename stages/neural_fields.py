@@ -176,10 +176,19 @@ class ObjectSDF(nn.Module):
 
     def sdf_gradient(self, x: torch.Tensor, h: float) -> torch.Tensor:
         """(N, 3) central-difference gradient of the SDF (the Eikonal term's numerical gradient)."""
+        return self.sdf_gradient_and_laplacian(x, h, laplacian=False)[0]
+
+    def sdf_gradient_and_laplacian(self, x: torch.Tensor, h: float, laplacian: bool = True):
+        """Central differences at object-frame points (N, 3) with step ``h`` (m): the SDF's
+        gradient (N, 3) and, if ``laplacian``, its Laplacian (N,) in 1/m from the same six
+        neighbours and the centre (None otherwise). A true SDF's Laplacian is the sum of the
+        surface's principal curvatures: 2 / r on a sphere of radius r."""
         offsets = torch.eye(3, dtype=x.dtype, device=x.device) * h
-        pts = torch.cat([x + o for o in offsets] + [x - o for o in offsets], 0)
-        d = self.sdf(pts).view(6, -1)
-        return ((d[:3] - d[3:]) / (2 * h)).t()
+        pts = torch.cat([x + o for o in offsets] + [x - o for o in offsets] + ([x] if laplacian else []), 0)
+        d = self.sdf(pts).view(7 if laplacian else 6, -1)
+        grad = ((d[:3] - d[3:6]) / (2 * h)).t()
+        lap = (d[:6].sum(0) - 6 * d[6]) / h ** 2 if laplacian else None
+        return grad, lap
 
 
 class BackgroundField(nn.Module):

@@ -69,6 +69,10 @@ class LossWeights:
     colour: float = 1.0
     depth: float = 1.0  # w2, paper units
     eikonal: float = 0.1  # w3
+    # mean |Laplacian| of the SDF at the Eikonal points (1 / paper unit, the same central
+    # differences; Neuralangelo's curvature loss): smooths the surface below the grid's scale
+    # (0 = the paper's, which has none)
+    curvature: float = 0.0
     sparsity: float = 2e-5  # w4, for a batch of 1024 rays (scaled to the batch size)
     sparsity_decay: float = 200.0  # w in w_sp = exp(-w max(z_m - z_i, 0)), paper units
     # z_m: "all_frames" = the paper's, each pixel's largest depth over all frames;

@@ -371,7 +371,7 @@ def training_losses(scene: DecomposedScene, out: dict, batch: dict, p, phase: st
     valid = batch["depth"] > 0
     losses["depth"] = ((out["depth"] - batch["depth"]).abs()[valid].mean() * units if valid.any()
                        else out["depth"].sum() * 0)
-    eik = sparsity = out["rgb"].new_zeros(())
+    eik = sparsity = curv = out["rgb"].new_zeros(())
     if w.sparsity_depth not in SPARSITY_DEPTHS:
         raise ValueError(f"reconstruct.losses.sparsity_depth must be one of {SPARSITY_DEPTHS}, got {w.sparsity_depth!r}")
     if phase != "background":
@@ -408,9 +408,12 @@ def training_losses(scene: DecomposedScene, out: dict, batch: dict, p, phase: st
             u = torch.rand(n, 3, generator=generator).to(xo.device)
             pts = torch.cat([xo[pick].detach(), obj.lo + u * (obj.hi - obj.lo)])
             h = obj.encoding.finest_voxel_m if isinstance(obj.encoding, GridEncoding) else 1e-3
-            g = obj.sdf_gradient(pts, h)
+            g, lap = obj.sdf_gradient_and_laplacian(pts, h, laplacian=w.curvature > 0)
             eik = eik + ((g.norm(dim=-1) - 1) ** 2).mean()
+            if lap is not None:
+                curv = curv + lap.abs().mean() / units  # 1 / paper unit
     losses["eikonal"] = eik
+    losses["curvature"] = curv
     losses["sparsity"] = sparsity
     losses["surface"] = (surface_loss(scene, batch, w.surface_truncation_m) * units
                          if w.surface > 0 and phase != "background" else eik.new_zeros(()))
@@ -421,7 +424,7 @@ def training_losses(scene: DecomposedScene, out: dict, batch: dict, p, phase: st
         losses["pose_smoothness"] = out["rgb"].new_zeros(())
     losses["total"] = (w.colour * losses["colour"] + w.depth * losses["depth"] + w.eikonal * losses["eikonal"]
                        + w.sparsity * losses["sparsity"] + w.pose_smoothness * losses["pose_smoothness"]
-                       + w.surface * losses["surface"])
+                       + w.surface * losses["surface"] + w.curvature * losses["curvature"])
     return losses
 
 
@@ -463,7 +466,7 @@ def train(scene: DecomposedScene, data: TrainingData, p, device, progress, log) 
         object_sampler = RaySampler(anchor_labels(data.labels, scene.twist_index.cpu()).numpy(), data.robot.numpy(),
                                     p.object_fraction, p.seed, p.frames_per_batch)
     gen = torch.Generator().manual_seed(p.seed)
-    history: dict[str, list] = {k: [] for k in ("total", "colour", "depth", "eikonal", "sparsity", "pose_smoothness", "surface", "phase")}
+    history: dict[str, list] = {k: [] for k in ("total", "colour", "depth", "eikonal", "curvature", "sparsity", "pose_smoothness", "surface", "phase")}
     phases = [("background", sched.background_iterations, "background"),
               ("objects", sched.object_iterations, "objects"),
               ("joint", sched.joint_iterations, p.sampling)]
@@ -716,7 +719,7 @@ def plot_losses(history: dict, path: Path) -> None:
 
     fig, ax = plt.subplots(figsize=(8, 4.5))
     x = np.arange(len(history["total"]))
-    for k in ("total", "colour", "depth", "eikonal", "sparsity", "pose_smoothness", "surface"):
+    for k in ("total", "colour", "depth", "eikonal", "curvature", "sparsity", "pose_smoothness", "surface"):
         y = np.asarray(history[k], dtype=float)
         if (y > 0).any():
             win = max(1, len(y) // 100)

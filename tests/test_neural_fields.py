@@ -202,6 +202,11 @@ def test_object_field_starts_as_a_sphere_and_objects_move_with_their_poses():
     assert float(d[1]) == pytest.approx(0.025, abs=1e-4)
     g = obj.sdf_gradient(torch.tensor([[0.02, 0.0, 0.0]]), 1e-3)
     assert float(g.detach().norm()) == pytest.approx(1.0, abs=1e-2)
+    # the sphere prior's Laplacian (the curvature loss's): 2 / rho at distance rho from its centre
+    rho = torch.tensor([[0.02, 0.0, 0.0], [0.0, 0.035, 0.0], [0.01, 0.01, 0.01]])
+    g2, lap = obj.sdf_gradient_and_laplacian(rho, 1e-3)
+    assert torch.allclose(g2, obj.sdf_gradient(rho, 1e-3))
+    assert lap.detach().numpy() == pytest.approx((2 / rho.norm(dim=-1)).numpy(), rel=0.02)
     bg = BackgroundField([-1.0] * 3, [1.0] * 3, BackgroundFieldParams())
     # one frame: the object pushed 0.3 m along x; a ray along x through it sees its surface there
     T = torch.eye(4).repeat(1, 2, 1, 1)
