@@ -14,8 +14,8 @@ from stages.camera import PinholeCamera
 from stages.depth_noise import depth_to_millimetres
 from stages.discovery import Plane, Proposal, ProposalParams, TrackFrame, track_proposal
 from stages.geometry import make_transform, rotation_about_z, yaw_of
-from stages.poking_policy import (PokingParams, candidate_pokes, check_path_clear, inside_region, obstacle_boxes,
-                                   poke_start_end, poking_order)
+from stages.poking_policy import (PokingParams, candidate_pokes, check_path_clear, inside_region, moved_box_in_view,
+                                  obstacle_boxes, poke_start_end, poking_order)
 from stages.robot.interface import RobotError
 from stages.sim_world import Observation, SceneParams
 
@@ -175,7 +175,7 @@ def run_poking(ctx) -> None:
                     s3 = np.r_[g.start, _plane_z(plane, g.start) + poking.tool_height_m]
                     e3 = np.r_[g.end, _plane_z(plane, g.end) + poking.tool_height_m]
                     ok, why = _check_poke(arm, st, states, s3, e3, plane, pp, poking, scene, ready, world.T_world_cam,
-                                          g.contact)
+                                          g.contact, camera)
                     if ok:
                         chosen = (mode, g, s3, e3)
                         break
@@ -330,8 +330,10 @@ def _accumulated_yaw(log: list[dict], proposal_objects: dict[int, str | None]) -
 
 def _check_poke(arm, st: ProposalState, states: dict[int, ProposalState], s3, e3, plane: Plane,
                 pp: ProposalParams, poking: PokingParams, scene: SceneParams, ready_q,
-                T_world_cam: np.ndarray, contact: np.ndarray | None = None) -> tuple[bool, str]:
-    """Safety of one poke: table, other proposals, and the arm's reach along the path."""
+                T_world_cam: np.ndarray, contact: np.ndarray | None = None,
+                camera: PinholeCamera | None = None) -> tuple[bool, str]:
+    """Safety of one poke: table, other proposals, the pushed proposal staying in view, and
+    the arm's reach along the path."""
     lo, hi = np.array(pp.region_min), np.array(pp.region_max)
     if not inside_region(np.array([s3, e3]), lo, hi):
         return False, "the poke leaves the table region (proposals.region_min/max)"
@@ -344,6 +346,12 @@ def _check_poke(arm, st: ProposalState, states: dict[int, ProposalState], s3, e3
                                free_length, poking, contact, own_extent)
     if not ok:
         return False, why
+    if camera is not None and contact is not None and poking.keep_in_view_margin_px >= 0:
+        shift = np.asarray(e3[:2]) - np.asarray(contact)[:2]
+        ok, why = moved_box_in_view(own_extent, shift, [_plane_z(plane, c + shift) for c in own_extent[:, :2]],
+                                    st.proposal.height_m, camera, T_world_cam, poking.keep_in_view_margin_px)
+        if not ok:
+            return False, why
     from stages.sim_session import robot_base_in_world
 
     T_base_world = np.linalg.inv(robot_base_in_world(scene))

@@ -33,6 +33,12 @@ class PokingParams:
     # when Algorithm 1's poke is unsafe: its mirror image, then both with the push shortened
     # to these fractions of d_p (enough to tell a movable proposal from a fixed one)
     shortened_pokes: tuple[float, ...] = (0.6, 0.35)
+    # a poke must leave the pushed proposal inside the camera image with this margin (pixels):
+    # its box, moved as far as the tool goes past the contact point, from the table up to its
+    # height. An object pushed out of view can be neither tracked nor reconstructed there
+    # (on the default scene Algorithm 1 pushed the box off the bottom of the image: out of
+    # view in 247 of 351 kept frames). < 0: no such check (the paper's)
+    keep_in_view_margin_px: float = 10.0
     track: TrackParams = field(default_factory=TrackParams)  # box update after each poke
 
 
@@ -213,3 +219,28 @@ def _boxes_distance(a: np.ndarray, b: np.ndarray) -> float:
 def inside_region(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> bool:
     p = np.atleast_2d(points)[:, :2]
     return bool(np.all((p >= lo) & (p <= hi)))
+
+
+def moved_box_in_view(corners: np.ndarray, shift: np.ndarray, plane_z: np.ndarray, height_m: float,
+                      camera, T_world_cam: np.ndarray, margin_px: float) -> tuple[bool, str]:
+    """Whether a bird's-eye-view box ``corners`` (4, 2), moved by ``shift`` (2,) metres, stays
+    inside the image of ``camera`` (a PinholeCamera at ``T_world_cam``) with ``margin_px``
+    to spare: its corners at the table (``plane_z`` (4,), world z of the plane under each
+    moved corner) and ``height_m`` above it must all project in front of the camera and at
+    least that far inside the image border."""
+    moved = np.asarray(corners, dtype=float)[:, :2] + np.asarray(shift, dtype=float)[:2]
+    z = np.asarray(plane_z, dtype=float)
+    pts = np.vstack([np.c_[moved, z], np.c_[moved, z + height_m]])
+    T_cam_world = np.linalg.inv(T_world_cam)
+    cam = pts @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
+    if np.any(cam[:, 2] <= 1e-6):
+        return False, "the pushed proposal would end up behind the camera"
+    uv = camera.project(cam)
+    lo = margin_px
+    hi = np.array([camera.width - 1 - margin_px, camera.height - 1 - margin_px])
+    out = (uv < lo) | (uv > hi)
+    if out.any():
+        worst = float(max((lo - uv).max(), (uv - hi).max()))
+        return False, (f"the poke would push the proposal out of the camera's view "
+                       f"({worst:.0f} px beyond the {margin_px:g} px margin)")
+    return True, ""

@@ -159,3 +159,32 @@ def test_path_check_rejects_pushing_the_object_into_another():
     assert ok
     ok, why = check_path_clear(start, np.array([0.47, 0.03]), 0, boxes, heights, 0.012, 0.175, params, contact)
     assert not ok and "push proposal 0 into proposal 1" in why
+
+
+def test_a_poke_that_would_push_the_object_out_of_the_image_is_refused():
+    from stages.poking_policy import moved_box_in_view
+
+    # a camera 1 m above the table looking straight down at (0.5, 0): 640 x 480 px, f = 500 px;
+    # the image's u axis runs along the world's -y, so at the table it covers y in +-0.64 m
+    camera = PinholeCamera.from_fov(640, 480, 500.0)
+    T_world_cam = look_at(np.array([0.5, 0.0, 1.0]), np.array([0.5, 0.0, 0.0]), up=np.array([1.0, 0.0, 0.0]))
+    box = np.array([[0.45, -0.05], [0.55, -0.05], [0.55, 0.05], [0.45, 0.05]])
+    z = np.zeros(4)
+    ok, why = moved_box_in_view(box, np.array([0.0, 0.1]), z, 0.06, camera, T_world_cam, 10.0)
+    assert ok, why
+    # its top, 6 cm nearer the camera, spreads wider than its base: find the shift at which
+    # it leaves the image along y
+    edges = []
+    for dy in np.arange(0.0, 0.8, 0.005):
+        ok, _ = moved_box_in_view(box, np.array([0.0, dy]), z, 0.06, camera, T_world_cam, 10.0)
+        edges.append(ok)
+    first_out = 0.005 * edges.index(False)
+    # the top corner at y = 0.05 + dy, 0.94 m from the camera, reaches u = 629 (10 px margin)
+    expected = (629 - 319.5) / 500.0 * 0.94 - 0.05
+    assert first_out == pytest.approx(expected, abs=0.006)
+    ok, why = moved_box_in_view(box, np.array([0.0, 0.6]), z, 0.06, camera, T_world_cam, 10.0)
+    assert not ok and "out of the camera's view" in why
+    # a larger margin refuses sooner; a box behind the camera is refused too
+    assert not moved_box_in_view(box, np.array([0.0, expected - 0.03]), z, 0.06, camera, T_world_cam, 40.0)[0]
+    ok, why = moved_box_in_view(box, np.zeros(2), z + 1.5, 0.06, camera, T_world_cam, 10.0)
+    assert not ok and "behind the camera" in why
