@@ -7,7 +7,13 @@ connected components. Components belong to the object being poked
 at that moment (the poke events name its proposal): the largest one, and any that overlap
 that object's mask in the previous frame. Once the object has had a mask, the largest
 component counts only if it lies near that last mask (``max_mask_jump_px``): an object pushed
-out of the image must not hand its label to flow elsewhere. Label PNGs: 0 = none, k + 1 = proposal k.
+out of the image must not hand its label to flow elsewhere. Before its first mask, the
+proposal's own pixels (its points from discovery, projected) stand in for that last mask, so
+flow at the arm's edge on another object cannot become the poked object's first mask.
+The pixels of every other object's last mask (its proposal before its first) are left out of
+the poked object's flow and of its depth completion: objects resting against each other form
+one above-table region, which the completion would otherwise hand whole to the poked one.
+Label PNGs: 0 = none, k + 1 = proposal k.
 
 The robot mask (dilated by a margin, since flow bleeds past the arm's edge) is removed from
 the flow seed. The depth completion uses a depth-aware robot mask instead: near the arm, only
@@ -42,6 +48,11 @@ class MaskParams:
     # its last mask (0: anywhere): when it leaves the image or hides behind the arm, flow
     # elsewhere (another object at the arm's edge) must not take its label
     max_mask_jump_px: int = 40
+    # before an object's first mask, its proposal's projected points are its last mask (False:
+    # none, the largest moving component anywhere is taken)
+    seed_with_proposal: bool = True
+    # leave the other objects' last masks out of the poked object's flow and completion
+    exclude_other_objects: bool = True
 
 
 def poke_windows(events: list[dict]) -> list[tuple[int, int, int]]:
@@ -133,6 +144,27 @@ def object_components(moving, last, min_component_px: int, max_jump_px: int):
     return keep
 
 
+def proposal_pixels(points_world, K, T_world_cam, size: tuple[int, int], close_px: int):
+    """(H, W) bool: the pixels of world points (N, 3) seen by the camera (intrinsics ``K``,
+    pose ``T_world_cam``, image ``size`` = (width, height)), closed by ``close_px`` so the
+    projected points form a region."""
+    import cv2
+    import numpy as np
+
+    T = np.linalg.inv(T_world_cam)
+    cam = np.asarray(points_world, dtype=np.float64) @ T[:3, :3].T + T[:3, 3]
+    cam = cam[cam[:, 2] > 1e-6]
+    uv = np.round(cam[:, :2] / cam[:, 2:3] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]).astype(int)
+    w, h = size
+    uv = uv[(uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)]
+    out = np.zeros((h, w), dtype=np.uint8)
+    out[uv[:, 1], uv[:, 0]] = 1
+    if close_px > 0:
+        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * close_px + 1, 2 * close_px + 1))
+        out = cv2.morphologyEx(out, cv2.MORPH_CLOSE, k)
+    return out > 0
+
+
 def arm_like_pixels(band, arm_depth, depth, radius_px: int, tol_m: float):
     """(H, W) bool: pixels of ``band`` (the dilated robot mask) that may show the arm: no
     depth measurement, or a measured ``depth`` (H, W metres, NaN = none) within ``tol_m`` of
@@ -180,6 +212,11 @@ def run(ctx) -> None:
     k = 2 * p.robot_margin_px + 1
     margin = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
     previous: dict[int, np.ndarray] = {}
+    if p.seed_with_proposal:
+        points = np.load(Path(ctx.inputs["proposals"]) / "points.npz")
+        for d in json.loads((Path(ctx.inputs["proposals"]) / "proposals.json").read_text()):
+            previous[d["id"]] = proposal_pixels(points[f"proposal_{d['id']}"], rec.K, rec.T_world_cam,
+                                                rec.image_size, p.close_px)
     counts: dict[int, int] = {}
     for t in ctx.progress(kept, desc="masks", unit="frame"):
         owner = next((pid for pid, a, b in windows if a <= stamps[t] <= b), None)
@@ -194,13 +231,18 @@ def run(ctx) -> None:
             above = np.zeros(arm.shape, dtype=bool)
             ok = (h > p.min_height_m) & (h < p.max_height_m)
             above[uv[ok, 1], uv[ok, 0]] = True
-            m = clean_mask(moving_mask(f_out, f_in, p.flow_threshold_px) & ~arm & above, p.close_px) & ~arm & above
+            free = above.copy()
+            if p.exclude_other_objects:
+                for pid, last in previous.items():
+                    if pid != owner:
+                        free &= ~last
+            m = clean_mask(moving_mask(f_out, f_in, p.flow_threshold_px) & ~arm & free, p.close_px) & ~arm & free
             if p.complete_with_depth:
                 arm_like = arm
                 if p.robot_depth_tol_m > 0:
                     arm_like = arm_like_pixels(arm, load_arm_depth(arm_depth_dir, t), depth,
                                                p.robot_depth_window_px, p.robot_depth_tol_m)
-                m = complete_with_regions(m, above & ~arm_like, p.completion_overlap)
+                m = complete_with_regions(m, free & ~arm_like, p.completion_overlap)
             keep = object_components(m, previous.get(owner), p.min_component_px, p.max_mask_jump_px)
             if keep.any():
                 labels[keep] = owner + 1
@@ -215,7 +257,8 @@ STAGE = Stage(
     name="masks",
     run=run,
     inputs={"recording": "poke.recording", "flow": "flow.flow", "frames": "frames.frames",
-            "robot_masks": "robot_masks.masks", "robot_depth": "robot_masks.depth"},
+            "robot_masks": "robot_masks.masks", "robot_depth": "robot_masks.depth",
+            "proposals": "proposals.proposals"},
     params={"masks": MaskParams},
     outputs={"masks": "masks"},
     description="initial per-object masks: moving pixels minus the robot, split by the poke events",

@@ -169,3 +169,30 @@ def test_object_components_keep_the_object_where_it_was_not_the_largest_flow_els
     assert both[50, 20] and both[40, 120]
     # components under min_component_px are dropped
     assert not object_components(moving, None, 3000, 40).any()
+
+
+def test_an_objects_first_mask_must_lie_near_its_proposal():
+    from stages.camera import PinholeCamera, look_at
+    from stages.masks import object_components, proposal_pixels
+
+    # a camera 1 m above the table looking down at the origin, 160 x 100 px, f = 100 px: a
+    # proposal's points on a 10 cm square around (0.2, 0) land in a 10 x 10 px patch
+    camera = PinholeCamera.from_fov(160, 100, 100.0)
+    T_world_cam = look_at(np.array([0.0, 0.0, 1.0]), np.zeros(3), up=np.array([1.0, 0.0, 0.0]))
+    g = np.linspace(-0.05, 0.05, 21)
+    pts = np.stack(np.meshgrid(0.2 + g, g), -1).reshape(-1, 2)
+    seed = proposal_pixels(np.c_[pts, np.zeros(len(pts))], camera.K, T_world_cam, (160, 100), 1)
+    rows, cols = np.nonzero(seed)
+    T = np.linalg.inv(T_world_cam)
+    uv = camera.project(np.c_[pts, np.zeros(len(pts))] @ T[:3, :3].T + T[:3, 3])
+    assert seed.sum() == pytest.approx(11 * 11, abs=12)
+    assert abs(rows.mean() - uv[:, 1].mean()) < 1 and abs(cols.mean() - uv[:, 0].mean()) < 1
+    # the poke's first frames: flow at the arm's edge on another object, larger than the
+    # object's own first movement, is not taken as the object's first mask
+    moving = np.zeros((100, 160), bool)
+    r, c = int(rows.mean()), int(cols.mean())
+    moving[r - 4:r + 4, c - 4:c + 4] = True  # the object starting to move
+    moving[5:40, 120:155] = True  # flow elsewhere, far larger
+    ours = object_components(moving, seed, 20, 20)
+    assert ours[r, c] and not ours[:, 110:].any()
+    assert object_components(moving, None, 20, 20)[20, 140]  # without the seed the far flow wins
