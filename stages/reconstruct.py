@@ -112,7 +112,11 @@ class Schedule:
     joint_pose_warmup: float = 0.0
     lr_grid: float = 0.02  # grid features
     lr_network: float = 0.002  # MLP weights and beta
-    lr_poses: float = 0.001  # translation part of the twists, m per step (5e-3 was tried: unstable, up to 24 cm off)
+    # translation part of the twists, m per step. 3e-4: with every object in view (the
+    # keep-in-view poke rule) the initial translations are within 1-2 mm and 1e-3 let the
+    # joint phase drift from them (seed 0 means box / duck / cat 0.18 / 0.08 / 0.29 cm at
+    # 1e-3, 0.13 / 0.07 / 0.19 at 3e-4; the init's 0.10 / 0.04 / 0.05). 5e-3 was unstable
+    lr_poses: float = 0.0003
     # rotation part, rad per step. 3e-4: over seeds 0-2 of the default scene the rotation means
     # fell from 1.33 / 1.33 / 0.84 deg (box / duck / cat) at 1e-3 to 1.17 / 1.20 / 0.61, the
     # duck's and the cat's maxima rose from 5.9 / 4.2 to 6.2 / 5.0 (the init's: 6.5 / 5.7)
