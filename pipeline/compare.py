@@ -28,7 +28,12 @@ def flatten(obj: Any, prefix: str = "") -> dict[str, Any]:
 
 
 def descends_from(store: Store, stage: str, version: str, ancestor: tuple[str, str], _memo: dict | None = None) -> bool:
-    """Whether ``stage@version`` was computed (transitively) from ``ancestor``."""
+    """Whether ``stage@version`` was computed (transitively) from ``ancestor``.
+
+    Inputs enter a key by content, so a downstream version reused from the cache may name a
+    sibling of ``ancestor`` (or of one of its descendants) that wrote the same bytes: an
+    input counts as coming from ``ancestor`` when any version of its stage whose output has
+    that input's content descends from it."""
     memo = {} if _memo is None else _memo
     node = (stage, version)
     if node == ancestor:
@@ -40,9 +45,31 @@ def descends_from(store: Store, stage: str, version: str, ancestor: tuple[str, s
         inputs = store.manifest(stage, version).get("inputs", {})
     except Exception:
         return False
-    result = any(descends_from(store, i["stage"], i["version"], ancestor, memo) for i in inputs.values())
+    result = any(descends_from(store, src, v, ancestor, memo)
+                 for i in inputs.values() for src, v in _same_content_versions(store, i, memo))
     memo[node] = result
     return result
+
+
+def _same_content_versions(store: Store, inp: dict, memo: dict) -> list[tuple[str, str]]:
+    """(stage, version) of every version of ``inp``'s stage whose output ``inp["output"]``
+    has ``inp["content"]`` (the named version first)."""
+    out = [(inp["stage"], inp["version"])]
+    content = inp.get("content")
+    if content is None or "output" not in inp:
+        return out
+    key = ("content", inp["stage"], inp["output"])
+    if key not in memo:
+        index: dict[str, list[str]] = {}
+        for v in store.version_ids(inp["stage"]):
+            try:
+                c = store.manifest(inp["stage"], v)["outputs"][inp["output"]]["content"]
+            except Exception:
+                continue
+            index.setdefault(c, []).append(v)
+        memo[key] = index
+    out += [(inp["stage"], v) for v in memo[key].get(content, []) if v != inp["version"]]
+    return out
 
 
 def downstream_version(store: Store, stage: str, of: tuple[str, str]) -> str | None:

@@ -60,6 +60,21 @@ def test_compare_filters_metrics_and_notes_missing_downstream(toy):
     assert "no 'sink' version computed from it yet" in out
 
 
+def test_compare_finds_a_downstream_version_reused_from_an_identical_sibling(toy):
+    toy.poke("run", "sink")
+    first = toy.versions("double")
+    toy.poke("run", "double", "--force")  # a second version of the same key, same bytes
+    second = [v for v in toy.versions("double") if v not in first]
+    assert len(second) == 1
+    toy.reset_counter()
+    toy.poke("run", "sink")
+    assert toy.runs() == []  # sink is reused: its manifest names the first double version
+    out = toy.poke("compare", f"double@{second[0]}", "--metrics-of", "sink", "--csv").stdout
+    rows = list(csv.reader(io.StringIO(out)))
+    assert rows[0][-2:] == ["score", "score Δ"] and rows[1][-2] == "0.6"
+    assert "computed from it yet" not in out
+
+
 def test_versions_lists_latest_and_tags(toy):
     _tagged_variants(toy)
     out = toy.poke("versions", "double").stdout
