@@ -144,18 +144,16 @@ def object_components(moving, last, min_component_px: int, max_jump_px: int):
     return keep
 
 
-def proposal_pixels(points_world, K, T_world_cam, size: tuple[int, int], close_px: int):
-    """(H, W) bool: the pixels of world points (N, 3) seen by the camera (intrinsics ``K``,
-    pose ``T_world_cam``, image ``size`` = (width, height)), closed by ``close_px`` so the
-    projected points form a region."""
+def proposal_pixels(points_world, camera, T_world_cam, close_px: int):
+    """(H, W) bool: the pixels of world points (N, 3) seen by ``camera`` (a PinholeCamera at
+    ``T_world_cam``), closed by ``close_px`` so the projected points form a region."""
     import cv2
     import numpy as np
 
     T = np.linalg.inv(T_world_cam)
     cam = np.asarray(points_world, dtype=np.float64) @ T[:3, :3].T + T[:3, 3]
-    cam = cam[cam[:, 2] > 1e-6]
-    uv = np.round(cam[:, :2] / cam[:, 2:3] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]).astype(int)
-    w, h = size
+    uv = np.round(camera.project(cam[cam[:, 2] > 1e-6])).astype(int)
+    w, h = camera.width, camera.height
     uv = uv[(uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)]
     out = np.zeros((h, w), dtype=np.uint8)
     out[uv[:, 1], uv[:, 0]] = 1
@@ -215,8 +213,7 @@ def run(ctx) -> None:
     if p.seed_with_proposal:
         points = np.load(Path(ctx.inputs["proposals"]) / "points.npz")
         for d in json.loads((Path(ctx.inputs["proposals"]) / "proposals.json").read_text()):
-            previous[d["id"]] = proposal_pixels(points[f"proposal_{d['id']}"], rec.K, rec.T_world_cam,
-                                                rec.image_size, p.close_px)
+            previous[d["id"]] = proposal_pixels(points[f"proposal_{d['id']}"], cam, rec.T_world_cam, p.close_px)
     counts: dict[int, int] = {}
     for t in ctx.progress(kept, desc="masks", unit="frame"):
         owner = next((pid for pid, a, b in windows if a <= stamps[t] <= b), None)

@@ -181,7 +181,7 @@ def test_an_objects_first_mask_must_lie_near_its_proposal():
     T_world_cam = look_at(np.array([0.0, 0.0, 1.0]), np.zeros(3), up=np.array([1.0, 0.0, 0.0]))
     g = np.linspace(-0.05, 0.05, 21)
     pts = np.stack(np.meshgrid(0.2 + g, g), -1).reshape(-1, 2)
-    seed = proposal_pixels(np.c_[pts, np.zeros(len(pts))], camera.K, T_world_cam, (160, 100), 1)
+    seed = proposal_pixels(np.c_[pts, np.zeros(len(pts))], camera, T_world_cam, 1)
     rows, cols = np.nonzero(seed)
     T = np.linalg.inv(T_world_cam)
     uv = camera.project(np.c_[pts, np.zeros(len(pts))] @ T[:3, :3].T + T[:3, 3])
