@@ -34,6 +34,7 @@ class DecomposedScene(nn.Module):
             twist_index = torch.arange(F).expand(K, F)
         self.register_buffer("twist_index", twist_index.long().clone())
         self.occupancy: list[torch.Tensor] | None = None  # set by update_occupancy
+        self.solid_cores: list | None = None  # per object a space_carving.SolidCore, or None
 
     def frame_twists(self) -> torch.Tensor:
         """(K, F, 6) the twist each frame uses."""

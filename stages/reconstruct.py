@@ -91,9 +91,15 @@ class LossWeights:
     pose_smoothness: float = 0.005  # L1 between consecutive frames' pose corrections
     # |SDF| at the measured surface points inside each object's mask, truncated at
     # surface_truncation_m (paper units like the depth term; 0 = the paper's, which has none):
-    # a direct geometric pull of every frame's pose onto the shared shape
-    surface: float = 0.0
+    # a direct geometric pull of every frame's pose onto the shared shape. On alone it bent the
+    # box's unseen far corner in (F 0.949 -> 0.910); with solid_core it is the default
+    surface: float = 1.0
     surface_truncation_m: float = 0.01
+    # mean max(d, 0) (paper units) of each SDF at the uniform Eikonal points that fall in the
+    # object's carved solid core (stages.space_carving, SolidCoreParams): the unseen inside of
+    # an object, below its measured surface, never seen empty, stays solid (0 = the paper's).
+    # Without it the box's far bottom corner, which no frame sees, stayed cut 2-3 cm deep
+    solid_core: float = 1.0
     paper_units_per_metre: float = 2.5
 
 
@@ -128,6 +134,16 @@ class Schedule:
 
 
 @dataclass
+class SolidCoreParams:
+    """The carving of each object's solid core from the initial poses (stages.space_carving),
+    used only when ``losses.solid_core`` > 0."""
+    voxel_m: float = 0.004
+    free_margin_m: float = 0.005  # a voxel this far in front of a measured depth was seen empty
+    min_free_views: int = 2  # frames that must see a voxel empty to carve it
+    margin_m: float = 0.006  # the core keeps this far inside the hull, below the measured top, above the table
+
+
+@dataclass
 class ReconstructParams:
     seed: int = 0
     device: str = "auto"  # "auto" (CUDA when there is one), "cpu" or "cuda"
@@ -158,6 +174,7 @@ class ReconstructParams:
     object_field: ObjectFieldParams = field(default_factory=ObjectFieldParams)
     background_field: BackgroundFieldParams = field(default_factory=BackgroundFieldParams)
     losses: LossWeights = field(default_factory=LossWeights)
+    solid_core_carving: SolidCoreParams = field(default_factory=SolidCoreParams)
     schedule: Schedule = field(default_factory=Schedule)
     box_margin_m: float = 0.02  # around the object's points, in its frame
     mask_frame_stride: int = 4  # render masks for every n-th kept frame (the IoU is over those)
@@ -211,6 +228,11 @@ def run(ctx) -> None:
     # from here on object i of the scene (in object_ids' order) has label i + 1
     data.labels = R.relabel(data.labels, object_ids)
     scene = R.build_scene(p, bg_box, [boxes[k] for k in object_ids], torch.as_tensor(T_init), twists).to(device)
+    if p.losses.solid_core > 0:
+        scene.solid_cores = R.carve_solid_cores(data, T_init, [boxes[k] for k in object_ids],
+                                                (np.asarray(plane["normal"]), float(plane["offset"])),
+                                                p.solid_core_carving, ctx.progress)
+        ctx.log.info("solid cores (cm^3): %s", {k: round(c.volume_m3 * 1e6, 1) for k, c in zip(object_ids, scene.solid_cores)})
     t0 = time.monotonic()
     history = R.train(scene, data, p, device, ctx.progress, ctx.log)
     train_s = time.monotonic() - t0

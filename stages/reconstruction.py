@@ -371,7 +371,7 @@ def training_losses(scene: DecomposedScene, out: dict, batch: dict, p, phase: st
     valid = batch["depth"] > 0
     losses["depth"] = ((out["depth"] - batch["depth"]).abs()[valid].mean() * units if valid.any()
                        else out["depth"].sum() * 0)
-    eik = sparsity = curv = out["rgb"].new_zeros(())
+    eik = sparsity = curv = solid = out["rgb"].new_zeros(())
     if w.sparsity_depth not in SPARSITY_DEPTHS:
         raise ValueError(f"reconstruct.losses.sparsity_depth must be one of {SPARSITY_DEPTHS}, got {w.sparsity_depth!r}")
     if phase != "background":
@@ -410,10 +410,13 @@ def training_losses(scene: DecomposedScene, out: dict, batch: dict, p, phase: st
             h = obj.encoding.finest_voxel_m if isinstance(obj.encoding, GridEncoding) else 1e-3
             g, lap = obj.sdf_gradient_and_laplacian(pts, h, laplacian=w.curvature > 0)
             eik = eik + ((g.norm(dim=-1) - 1) ** 2).mean()
+            if w.solid_core > 0 and scene.solid_cores is not None:
+                solid = solid + solid_core_loss(obj, scene.solid_cores[k], pts[len(pts) - n:]) * units
             if lap is not None:
                 curv = curv + lap.abs().mean() / units  # 1 / paper unit
     losses["eikonal"] = eik
     losses["curvature"] = curv
+    losses["solid_core"] = solid
     losses["sparsity"] = sparsity
     losses["surface"] = (surface_loss(scene, batch, w.surface_truncation_m) * units
                          if w.surface > 0 and phase != "background" else eik.new_zeros(()))
@@ -424,8 +427,32 @@ def training_losses(scene: DecomposedScene, out: dict, batch: dict, p, phase: st
         losses["pose_smoothness"] = out["rgb"].new_zeros(())
     losses["total"] = (w.colour * losses["colour"] + w.depth * losses["depth"] + w.eikonal * losses["eikonal"]
                        + w.sparsity * losses["sparsity"] + w.pose_smoothness * losses["pose_smoothness"]
-                       + w.surface * losses["surface"] + w.curvature * losses["curvature"])
+                       + w.surface * losses["surface"] + w.curvature * losses["curvature"]
+                       + w.solid_core * losses["solid_core"])
     return losses
+
+
+def solid_core_loss(obj, core, points: torch.Tensor) -> torch.Tensor:
+    """Mean over object-frame ``points`` (N, 3) m of max(d, 0) (m), counting only the points in
+    the solid ``core`` (a space_carving.SolidCore): 0 when the SDF d is negative all over the
+    core, growing with how much of the core, and how far, it leaves outside the surface."""
+    inside = core.contains(points)
+    if not bool(inside.any()):
+        return points.new_zeros(())
+    return obj.sdf(points[inside]).clamp_min(0).sum() / len(points)
+
+
+def carve_solid_cores(data: TrainingData, T_init: np.ndarray, boxes: list, plane: tuple[np.ndarray, float], p,
+                      progress) -> list:
+    """Each object's solid core (stages.space_carving) from the training depth and labels
+    (object i = label i + 1) and its initial poses T_init (K, F, 4, 4); ``p`` SolidCoreParams."""
+    from stages.space_carving import carve_solid_core
+
+    depth, labels = data.depth.numpy(), data.labels.numpy()
+    return [carve_solid_core(depth, labels == i + 1, data.K, data.T_world_cam, T_init[i], lo, hi, plane,
+                             voxel_m=p.voxel_m, free_margin_m=p.free_margin_m, min_free_views=p.min_free_views,
+                             margin_m=p.margin_m)
+            for i, (lo, hi) in enumerate(progress(boxes, desc="reconstruct: carve solid cores", unit="object"))]
 
 
 def surface_loss(scene: DecomposedScene, batch: dict, truncation_m: float) -> torch.Tensor:
@@ -466,7 +493,7 @@ def train(scene: DecomposedScene, data: TrainingData, p, device, progress, log) 
         object_sampler = RaySampler(anchor_labels(data.labels, scene.twist_index.cpu()).numpy(), data.robot.numpy(),
                                     p.object_fraction, p.seed, p.frames_per_batch)
     gen = torch.Generator().manual_seed(p.seed)
-    history: dict[str, list] = {k: [] for k in ("total", "colour", "depth", "eikonal", "curvature", "sparsity", "pose_smoothness", "surface", "phase")}
+    history: dict[str, list] = {k: [] for k in ("total", "colour", "depth", "eikonal", "curvature", "sparsity", "pose_smoothness", "surface", "solid_core", "phase")}
     phases = [("background", sched.background_iterations, "background"),
               ("objects", sched.object_iterations, "objects"),
               ("joint", sched.joint_iterations, p.sampling)]
@@ -719,7 +746,7 @@ def plot_losses(history: dict, path: Path) -> None:
 
     fig, ax = plt.subplots(figsize=(8, 4.5))
     x = np.arange(len(history["total"]))
-    for k in ("total", "colour", "depth", "eikonal", "curvature", "sparsity", "pose_smoothness", "surface"):
+    for k in ("total", "colour", "depth", "eikonal", "curvature", "sparsity", "pose_smoothness", "surface", "solid_core"):
         y = np.asarray(history[k], dtype=float)
         if (y > 0).any():
             win = max(1, len(y) // 100)

@@ -271,7 +271,7 @@ def test_sparsity_spares_the_band_just_behind_the_background_surface():
     from stages.reconstruct import ReconstructParams
     from stages.reconstruction import build_scene, training_losses
 
-    p = ReconstructParams()
+    p = ReconstructParams(losses=replace(ReconstructParams().losses, surface=0.0))  # the batch has no labels
     scene = build_scene(p, ([-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]), [([-0.1] * 3, [0.1] * 3)],
                         torch.eye(4, dtype=torch.float64)[None, None].expand(1, 1, 4, 4).clone())
     # one ray, z_m = 1 m; samples 1 cm and 5 cm behind it, seen through (transmittance 1)
@@ -302,7 +302,7 @@ def test_sparsity_per_unit_length_does_not_depend_on_how_densely_the_ray_is_samp
     from stages.reconstruction import build_scene, training_losses
 
     p = ReconstructParams(losses=replace(ReconstructParams().losses, sparsity_behind_band_m=0.0,
-                                         sparsity_visible_only=False))
+                                         sparsity_visible_only=False, surface=0.0))
     scene = build_scene(p, ([-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]), [([-0.1] * 3, [0.1] * 3)],
                         torch.eye(4, dtype=torch.float64)[None, None].expand(1, 1, 4, 4).clone())
     assert isinstance(scene, DecomposedScene)

@@ -19,6 +19,8 @@ reconstruct:
     beta_init_m: 0.04  # VolSDF's 0.1 in its unit sphere, for a scene of about 0.4 m
   losses:
     sparsity_sample_spacing_m: 0.0  # the paper's sum over its uniform samples, unweighted
+    surface: 0.0  # the paper has neither of our two geometric terms
+    solid_core: 0.0
   background_field:
     encoding: frequency
     frequencies: 10
