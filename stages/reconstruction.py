@@ -446,10 +446,12 @@ def carve_solid_cores(data: TrainingData, T_init: np.ndarray, boxes: list, plane
                       progress) -> list:
     """Each object's solid core (stages.space_carving) from the training depth and labels
     (object i = label i + 1) and its initial poses T_init (K, F, 4, 4); ``p`` SolidCoreParams."""
+    from stages.camera import PinholeCamera
     from stages.space_carving import carve_solid_core
 
     depth, labels = data.depth.numpy(), data.labels.numpy()
-    return [carve_solid_core(depth, labels == i + 1, data.K, data.T_world_cam, T_init[i], lo, hi, plane,
+    camera = PinholeCamera(data.K, depth.shape[2], depth.shape[1])
+    return [carve_solid_core(depth, labels == i + 1, camera, data.T_world_cam, T_init[i], lo, hi, plane,
                              voxel_m=p.voxel_m, free_margin_m=p.free_margin_m, min_free_views=p.min_free_views,
                              margin_m=p.margin_m)
             for i, (lo, hi) in enumerate(progress(boxes, desc="reconstruct: carve solid cores", unit="object"))]

@@ -13,7 +13,7 @@ Units: metres. Object frames as in ``decomposed_scene``: x_world = T_world_objec
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -26,13 +26,19 @@ class SolidCore:
     lo: np.ndarray  # (3,) m, the grid's corner
     voxel_m: float
     solid: np.ndarray  # (nx, ny, nz) bool
+    _on_device: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def contains(self, x: torch.Tensor) -> torch.Tensor:
         """(N,) bool: whether object-frame points ``x`` (N, 3) m fall in a solid voxel (points
-        outside the grid are not solid)."""
-        grid = torch.as_tensor(self.solid, device=x.device)
-        idx = torch.floor((x - torch.as_tensor(self.lo, dtype=x.dtype, device=x.device)) / self.voxel_m).long()
-        size = torch.as_tensor(self.solid.shape, device=x.device)
+        outside the grid are not solid). Called every iteration: the grid, its corner and its
+        size are copied to ``x``'s device once."""
+        key = (x.device, x.dtype)
+        if key not in self._on_device:
+            self._on_device[key] = (torch.as_tensor(self.solid, device=x.device),
+                                    torch.as_tensor(self.lo, dtype=x.dtype, device=x.device),
+                                    torch.as_tensor(self.solid.shape, device=x.device))
+        grid, lo, size = self._on_device[key]
+        idx = torch.floor((x - lo) / self.voxel_m).long()
         inside = ((idx >= 0) & (idx < size)).all(-1)
         out = torch.zeros(len(x), dtype=torch.bool, device=x.device)
         i = idx[inside]
@@ -52,22 +58,24 @@ def voxel_centres(lo, hi, voxel_m: float) -> tuple[np.ndarray, tuple[int, int, i
     return np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3), shape
 
 
-def carve_solid_core(depth: np.ndarray, object_mask: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray,
+def carve_solid_core(depth: np.ndarray, object_mask: np.ndarray, camera, T_world_cam: np.ndarray,
                      T_world_object: np.ndarray, lo, hi, plane: tuple[np.ndarray, float], *,
                      voxel_m: float = 0.004, free_margin_m: float = 0.005, min_free_views: int = 2,
                      margin_m: float = 0.006) -> SolidCore:
     """The solid core of one object (see the module docstring).
 
     depth (F, H, W) m along the camera z (0 = none); object_mask (F, H, W) bool, the object's
-    pixels; K (3, 3); T_world_cam (4, 4); T_world_object (F, 4, 4) its pose in each frame;
-    lo, hi (3,) its box in its frame; plane = (unit normal (3,), offset) of the support plane
-    n.x + offset = 0, n pointing up. A voxel counts as seen empty in a frame when its camera
-    depth is at least ``free_margin_m`` in front of the depth measured at its pixel, and as
-    carved when ``min_free_views`` frames saw it empty (a single flying pixel carves nothing).
+    pixels; camera a ``stages.camera.PinholeCamera`` at T_world_cam (4, 4); T_world_object
+    (F, 4, 4) the object's pose in each frame; lo, hi (3,) its box in its frame; plane =
+    (unit normal (3,), offset) of the support plane n.x + offset = 0, n pointing up. A voxel
+    counts as seen empty in a frame when its camera depth is at least ``free_margin_m`` in
+    front of the depth measured at its pixel, and as carved when ``min_free_views`` frames saw
+    it empty (a single flying pixel carves nothing).
     """
     from scipy import ndimage
 
-    F, H, W = depth.shape
+    from stages.geometry import invert, transform_points
+
     X, shape = voxel_centres(lo, hi, voxel_m)
     up = np.asarray(plane[0], dtype=np.float64)
     up = up / np.linalg.norm(up)
@@ -75,31 +83,25 @@ def carve_solid_core(depth: np.ndarray, object_mask: np.ndarray, K: np.ndarray, 
     e1 = np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0])
     e1 /= np.linalg.norm(e1)
     e2 = np.cross(up, e1)
-    R_wc, t_wc = T_world_cam[:3, :3], T_world_cam[:3, 3]
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    u_img, v_img = np.meshgrid(np.arange(W), np.arange(H))
+    T_cam_world = invert(T_world_cam)
     free = np.zeros(len(X), np.int32)
     under = np.zeros(len(X), bool)
     above = np.ones(len(X), bool)
-    for f in range(F):
-        xw = X @ T_world_object[f][:3, :3].T + T_world_object[f][:3, 3]
+    for f in range(len(depth)):
+        xw = transform_points(T_world_object[f], X)
         height = xw @ up + offset
         above &= height > margin_m
-        xc = (xw - t_wc) @ R_wc
-        z = xc[:, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            u = np.floor(fx * xc[:, 0] / z + cx + 0.5)
-            v = np.floor(fy * xc[:, 1] / z + cy + 0.5)
-        on = (z > 0) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
-        d = np.zeros(len(X))
-        d[on] = depth[f][v[on].astype(int), u[on].astype(int)]
-        free += on & (d > 0) & (z < d - free_margin_m)
-        pix = object_mask[f] & (depth[f] > 0)
-        if not pix.any():
+        xc = transform_points(T_cam_world, xw)
+        ahead = np.nonzero(xc[:, 2] > 0)[0]
+        uv = np.floor(camera.project(xc[ahead]) + 0.5).astype(np.int64)
+        on = (uv[:, 0] >= 0) & (uv[:, 0] < camera.width) & (uv[:, 1] >= 0) & (uv[:, 1] < camera.height)
+        ahead, uv = ahead[on], uv[on]
+        d = depth[f][uv[:, 1], uv[:, 0]]
+        free[ahead[(d > 0) & (xc[ahead, 2] < d - free_margin_m)]] += 1
+        pts, _ = camera.backproject(depth[f], object_mask[f])
+        if len(pts) == 0:
             continue
-        zs = depth[f][pix]
-        pc = np.stack([(u_img[pix] - cx) / fx * zs, (v_img[pix] - cy) / fy * zs, zs], -1)
-        ps = pc @ R_wc.T + t_wc
+        ps = transform_points(T_world_cam, pts)
         # the highest measured point of the object in each world column of voxel_m
         ia, ib = np.floor(ps @ e1 / voxel_m).astype(np.int64), np.floor(ps @ e2 / voxel_m).astype(np.int64)
         a0, b0 = ia.min(), ib.min()

@@ -6,13 +6,14 @@ import numpy as np
 import pytest
 import torch
 
-from stages.camera import look_at
+from stages.camera import PinholeCamera, look_at
 from stages.geometry import make_transform
 from stages.space_carving import carve_solid_core
 
 HALF = np.array([0.06, 0.035, 0.025])  # the box's half extents, m; it rests on z = 0
 W, H = 320, 240
 K = np.array([[280.0, 0, W / 2], [0, 280.0, H / 2], [0, 0, 1]])
+CAMERA = PinholeCamera(K, W, H)
 T_WORLD_CAM = look_at(np.array([0.0, -0.45, 0.35]), np.array([0.0, 0.0, 0.02]))
 
 
@@ -44,7 +45,7 @@ def _carve(yaws, **kwargs):
     poses = np.stack([_yaw_pose(y) for y in yaws])
     depth, mask = map(np.stack, zip(*(_render(T) for T in poses)))
     lo, hi = -HALF - 0.02, HALF + 0.02
-    return carve_solid_core(depth, mask, K, T_WORLD_CAM, poses, lo, hi, (np.array([0.0, 0.0, 1.0]), 0.0),
+    return carve_solid_core(depth, mask, CAMERA, T_WORLD_CAM, poses, lo, hi, (np.array([0.0, 0.0, 1.0]), 0.0),
                             voxel_m=0.004, margin_m=0.006, **kwargs)
 
 
@@ -91,7 +92,7 @@ def test_a_single_view_of_a_voxel_as_empty_carves_nothing_two_do():
     centre_c = np.linalg.inv(T_WORLD_CAM) @ poses[0] @ np.array([0, 0, 0, 1.0])
     u = int(np.floor(K[0, 0] * centre_c[0] / centre_c[2] + K[0, 2] + 0.5))
     v = int(np.floor(K[1, 1] * centre_c[1] / centre_c[2] + K[1, 2] + 0.5))
-    args = (K, T_WORLD_CAM, poses, -HALF - 0.02, HALF + 0.02, (np.array([0.0, 0.0, 1.0]), 0.0))
+    args = (CAMERA, T_WORLD_CAM, poses, -HALF - 0.02, HALF + 0.02, (np.array([0.0, 0.0, 1.0]), 0.0))
     centre = torch.zeros(1, 3)
     depth[0, v - 1:v + 2, u - 1:u + 2] = 2.0
     assert bool(carve_solid_core(depth, mask, *args).contains(centre)[0])
