@@ -2,7 +2,8 @@
 
 Object k's pose in frame f is T_world_object = T_init(f) exp(xi) with the twist xi (the
 correction, in the object frame) a parameter; frame 0's twist is held at zero, so the first
-frame defines the object frame. Frames may share a twist (``twist_index``): a frame in which
+frame defines the object frame, or, for an object marked in ``mean_gauge``, the mean of its
+twists over the frames is (its frames' poses on average define it). Frames may share a twist (``twist_index``): a frame in which
 the object does not move uses the twist of the frame before it. A world point x is seen by object k at
 x_o = T_world_object^-1 x (the paper's x_o = (xi_t^k)^-1 x).
 """
@@ -19,17 +20,22 @@ from stages.volume_rendering import composite, ray_box_intersection, stratified_
 
 class DecomposedScene(nn.Module):
     def __init__(self, background: BackgroundField, objects: list[ObjectSDF], T_init: torch.Tensor,
-                 twist_index: torch.Tensor | None = None):
+                 twist_index: torch.Tensor | None = None, mean_gauge: torch.Tensor | None = None):
         """``T_init``: (K, F, 4, 4) initial T_world_object of K objects in F frames;
-        ``twist_index``: (K, F) which frame's twist each frame uses (default: its own)."""
+        ``twist_index``: (K, F) which frame's twist each frame uses (default: its own);
+        ``mean_gauge``: (K,) bool, the objects whose twists are centred (their mean over the F
+        frames held at zero) instead of frame 0's held at zero (default: none)."""
         super().__init__()
         K, F = T_init.shape[:2]
         self.background = background
         self.objects = nn.ModuleList(objects)
         self.register_buffer("T_init", T_init.float())
         self.pose_twists = nn.Parameter(torch.zeros(K, F, 6))
-        self.register_buffer("pose_free", torch.ones(F, 1))
-        self.pose_free[0] = 0.0
+        if mean_gauge is None:
+            mean_gauge = torch.zeros(K, dtype=torch.bool)
+        self.register_buffer("pose_mean_gauge", mean_gauge.bool().clone())
+        self.register_buffer("pose_free", torch.ones(K, F, 1))
+        self.pose_free[~self.pose_mean_gauge, 0] = 0.0
         if twist_index is None:
             twist_index = torch.arange(F).expand(K, F)
         self.register_buffer("twist_index", twist_index.long().clone())
@@ -39,7 +45,10 @@ class DecomposedScene(nn.Module):
     def frame_twists(self) -> torch.Tensor:
         """(K, F, 6) the twist each frame uses."""
         xi = self.pose_twists * self.pose_free
-        return torch.gather(xi, 1, self.twist_index[..., None].expand(-1, -1, 6))
+        xi = torch.gather(xi, 1, self.twist_index[..., None].expand(-1, -1, 6))
+        if bool(self.pose_mean_gauge.any()):
+            xi = torch.where(self.pose_mean_gauge[:, None, None], xi - xi.mean(1, keepdim=True), xi)
+        return xi
 
     def field_parameters(self):
         return [p for n, p in self.named_parameters() if n != "pose_twists"]

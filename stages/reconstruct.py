@@ -116,13 +116,21 @@ class Schedule:
     # share of the joint iterations at the start in which the object fields are held and only
     # the poses (and the background) move
     joint_pose_warmup: float = 0.0
+    # an object whose first pose (frame 0's twist) is shared by fewer than this share of the
+    # kept frames is centred on the mean of its twists instead of holding frame 0's pose
+    # (reconstruction.pose_gauges; 0 = always hold frame 0's, the paper's). The default scene's
+    # box is pushed from its 16th of 398 kept frames on: held, its shape settled where the
+    # later frames put it and every pose after frame 15 carried a 1 mm offset
+    first_pose_min_share: float = 0.1
     lr_grid: float = 0.02  # grid features
     lr_network: float = 0.002  # MLP weights and beta
-    # translation part of the twists, m per step. 3e-4: with every object in view (the
-    # keep-in-view poke rule) the initial translations are within 1-2 mm and 1e-3 let the
-    # joint phase drift from them (seed 0 means box / duck / cat 0.18 / 0.08 / 0.29 cm at
-    # 1e-3, 0.13 / 0.07 / 0.19 at 3e-4; the init's 0.10 / 0.04 / 0.05). 5e-3 was unstable
-    lr_poses: float = 0.0003
+    # translation part of the twists, m per step. 1e-4: with every object in view (the
+    # keep-in-view poke rule) the initial translations are within 1-2 mm and faster rates let
+    # the joint phase drift from them (seed 0 means box / duck / cat 0.18 / 0.08 / 0.29 cm at
+    # 1e-3, 0.13 / 0.07 / 0.19 at 3e-4 before the surface and solid-core terms; with them
+    # 0.113 / 0.078 / 0.053 at 3e-4, 0.104 / 0.060 / 0.053 at 1e-4; the init's 0.10 / 0.04 /
+    # 0.05). 5e-3 was unstable
+    lr_poses: float = 0.0001
     # rotation part, rad per step. 3e-4: over seeds 0-2 of the default scene the rotation means
     # fell from 1.33 / 1.33 / 0.84 deg (box / duck / cat) at 1e-3 to 1.17 / 1.20 / 0.61, the
     # duck's and the cat's maxima rose from 5.9 / 4.2 to 6.2 / 5.0 (the init's: 6.5 / 5.7)
@@ -227,7 +235,13 @@ def run(ctx) -> None:
                                                            p.rest_mask_from_border))
     # from here on object i of the scene (in object_ids' order) has label i + 1
     data.labels = R.relabel(data.labels, object_ids)
-    scene = R.build_scene(p, bg_box, [boxes[k] for k in object_ids], torch.as_tensor(T_init), twists).to(device)
+    twist_index = twists if twists is not None else torch.arange(len(kept)).expand(len(object_ids), -1)
+    gauges = R.pose_gauges(twist_index, p.schedule.first_pose_min_share)
+    ctx.log.info("first pose shared by %s of %d kept frames; centred on the mean twist: %s",
+                 [int((twist_index[i] == 0).sum()) for i in range(len(object_ids))], len(kept),
+                 [k for i, k in enumerate(object_ids) if gauges[i]])
+    scene = R.build_scene(p, bg_box, [boxes[k] for k in object_ids], torch.as_tensor(T_init), twists,
+                          gauges).to(device)
     if p.losses.solid_core > 0:
         scene.solid_cores = R.carve_solid_cores(data, T_init, [boxes[k] for k in object_ids],
                                                 (np.asarray(plane["normal"]), float(plane["offset"])),

@@ -161,10 +161,20 @@ def background_box(data: TrainingData, margin_m: float = 0.03, max_extent_m: flo
     return lo.round(4).tolist(), hi.round(4).tolist()
 
 
-def build_scene(p, bg_box, object_boxes, T_init: torch.Tensor, twist_index: torch.Tensor | None = None) -> DecomposedScene:
+def build_scene(p, bg_box, object_boxes, T_init: torch.Tensor, twist_index: torch.Tensor | None = None,
+                mean_gauge: torch.Tensor | None = None) -> DecomposedScene:
     background = BackgroundField(bg_box[0], bg_box[1], p.background_field)
     objects = [ObjectSDF(lo, hi, p.object_field) for lo, hi in object_boxes]
-    return DecomposedScene(background, objects, T_init, twist_index)
+    return DecomposedScene(background, objects, T_init, twist_index, mean_gauge)
+
+
+def pose_gauges(twist_index: torch.Tensor, min_share: float) -> torch.Tensor:
+    """(K,) bool: the objects whose frame-0 twist is shared by fewer than ``min_share`` of the
+    F frames (``twist_index`` (K, F)). Holding frame 0's pose pins the shape to those frames'
+    data only; when they are few (the box of the default scene, pushed from its 16th kept frame
+    on), the other frames pull the shape off them and every later pose inherits the offset,
+    so such an object is centred on the mean of its twists instead (DecomposedScene)."""
+    return (twist_index == 0).float().mean(1) < min_share
 
 
 def static_twist_index(labels: torch.Tensor, object_ids: list[int]) -> torch.Tensor:
@@ -598,7 +608,11 @@ def load_scene(checkpoints: Path, device: str | torch.device = "cpu") -> tuple[D
                         background_field=SimpleNamespace(**meta["background_field"]))
     T0 = torch.eye(4).expand(len(ids), meta["frames"], 4, 4).clone()
     scene = build_scene(p, meta["background_box"], [meta["object_boxes"][str(k)] for k in ids], T0)
-    scene.load_state_dict(load_file(str(checkpoints / "scene.safetensors")))
+    state = load_file(str(checkpoints / "scene.safetensors"))
+    if state["pose_free"].dim() == 2:  # a checkpoint from before per-object gauges: frame 0 held for all
+        state["pose_free"] = state["pose_free"].expand(len(ids), -1, -1).clone()
+        state["pose_mean_gauge"] = torch.zeros(len(ids), dtype=torch.bool)
+    scene.load_state_dict(state)
     for prm in scene.parameters():
         prm.requires_grad_(False)
     return scene.to(device).eval(), meta

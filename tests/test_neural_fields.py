@@ -349,3 +349,44 @@ def test_a_fixed_small_beta_renders_the_surface_silhouette():
     assert float(obj.beta().detach()) == pytest.approx(0.004)  # restored
     with fixed_beta([obj], 0.0):  # 0 leaves the learned beta
         assert opacity(0.006) > 0.5
+
+
+def test_an_object_whose_first_pose_covers_few_frames_is_centred_on_its_mean_twist(tmp_path):
+    from types import SimpleNamespace
+
+    from stages.reconstruction import load_scene, pose_gauges, save_scene
+
+    # object 0 moves from frame 1 on (its frame-0 twist covers 1 of 5 frames), object 1 from
+    # frame 3 on (3 of 5)
+    idx = torch.tensor([[0, 1, 2, 3, 4], [0, 0, 0, 3, 4]])
+    assert pose_gauges(idx, 0.5).tolist() == [True, False]
+    assert pose_gauges(idx, 0.0).tolist() == [False, False]  # the paper's: frame 0 always held
+    T = torch.eye(4).repeat(2, 5, 1, 1)
+    bg = BackgroundField([-1.0] * 3, [1.0] * 3, BackgroundFieldParams())
+    objs = [ObjectSDF([-0.05] * 3, [0.05] * 3, ObjectFieldParams()) for _ in range(2)]
+    scene = DecomposedScene(bg, objs, T, idx, pose_gauges(idx, 0.5))
+    with torch.no_grad():
+        scene.pose_twists[:, :, 0] = torch.tensor([0.5, 0.02, 0.02, 0.03, 0.03])  # x translations
+    x = scene.object_poses()[:, :, 0, 3].detach()
+    # object 0: every frame's twist counts, less their mean (0.12); the relative motion stays
+    assert x[0].tolist() == pytest.approx([0.38, -0.1, -0.1, -0.09, -0.09], abs=1e-6)
+    assert float(x[0].mean()) == pytest.approx(0.0, abs=1e-6)
+    # object 1: frame 0's twist (shared by frames 1 and 2) held at zero whatever it says
+    assert x[1].tolist() == pytest.approx([0.0, 0.0, 0.0, 0.03, 0.03], abs=1e-6)
+    # the gauge is part of the checkpoint: a loaded scene gives the same poses
+    p = SimpleNamespace(object_field=ObjectFieldParams(), background_field=BackgroundFieldParams())
+    boxes = {0: ([-0.05] * 3, [0.05] * 3), 1: ([-0.05] * 3, [0.05] * 3)}
+    save_scene(scene, tmp_path, p, ([-1.0] * 3, [1.0] * 3), boxes, [0, 1], list(range(5)), np.eye(4))
+    loaded, _ = load_scene(tmp_path)
+    assert torch.allclose(loaded.object_poses(), scene.object_poses().detach())
+    # a checkpoint from before per-object gauges (pose_free (F, 1), frame 0 held) still loads
+    from safetensors.torch import load_file, save_file
+
+    state = load_file(str(tmp_path / "scene.safetensors"))
+    state["pose_free"] = torch.ones(5, 1)
+    state["pose_free"][0] = 0.0
+    del state["pose_mean_gauge"]
+    save_file(state, str(tmp_path / "scene.safetensors"))
+    old, _ = load_scene(tmp_path)
+    held = old.object_poses()[:, :, 0, 3].flatten().tolist()
+    assert held == pytest.approx([0.0, 0.02, 0.02, 0.03, 0.03, 0.0, 0.0, 0.0, 0.03, 0.03], abs=1e-6)

@@ -34,3 +34,4 @@ reconstruct:
     lr_network: 0.0005
     lr_poses: 0.001
     lr_pose_rotation: 0.001
+    first_pose_min_share: 0.0  # frame 0's pose always held
