@@ -3,8 +3,9 @@
 Object k's pose in frame f is T_world_object = T_init(f) exp(xi) with the twist xi (the
 correction, in the object frame) a parameter; frame 0's twist is held at zero, so the first
 frame defines the object frame, or, for an object marked in ``mean_gauge``, the mean of its
-twists over the frames is (its frames' poses on average define it). Frames may share a twist (``twist_index``): a frame in which
-the object does not move uses the twist of the frame before it. A world point x is seen by object k at
+twists over the frames is (its frames' poses on average define it). Frames may share a twist
+(``twist_index``): a frame in which the object does not move uses the twist of the frame
+before it. A world point x is seen by object k at
 x_o = T_world_object^-1 x (the paper's x_o = (xi_t^k)^-1 x).
 """
 

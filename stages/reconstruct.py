@@ -119,8 +119,8 @@ class Schedule:
     # an object whose first pose (frame 0's twist) is shared by fewer than this share of the
     # kept frames is centred on the mean of its twists instead of holding frame 0's pose
     # (reconstruction.pose_gauges; 0 = always hold frame 0's, the paper's). The default scene's
-    # box is pushed from its 16th of 398 kept frames on: held, its shape settled where the
-    # later frames put it and every pose after frame 15 carried a 1 mm offset
+    # box is pushed from its 13th of 398 kept frames on: held, its shape settled where the
+    # later frames put it and every pose after its first push carried a 1 mm offset
     first_pose_min_share: float = 0.1
     lr_grid: float = 0.02  # grid features
     lr_network: float = 0.002  # MLP weights and beta

@@ -171,7 +171,7 @@ def build_scene(p, bg_box, object_boxes, T_init: torch.Tensor, twist_index: torc
 def pose_gauges(twist_index: torch.Tensor, min_share: float) -> torch.Tensor:
     """(K,) bool: the objects whose frame-0 twist is shared by fewer than ``min_share`` of the
     F frames (``twist_index`` (K, F)). Holding frame 0's pose pins the shape to those frames'
-    data only; when they are few (the box of the default scene, pushed from its 16th kept frame
+    data only; when they are few (the box of the default scene, pushed from its 13th kept frame
     on), the other frames pull the shape off them and every later pose inherits the offset,
     so such an object is centred on the mean of its twists instead (DecomposedScene)."""
     return (twist_index == 0).float().mean(1) < min_share
