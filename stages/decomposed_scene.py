@@ -44,12 +44,12 @@ class DecomposedScene(nn.Module):
         self.solid_cores: list | None = None  # per object a space_carving.SolidCore, or None
 
     def frame_twists(self) -> torch.Tensor:
-        """(K, F, 6) the twist each frame uses."""
+        """(K, F, 6) the twist each frame uses. A centred object's mean is subtracted as a
+        constant (detached), so a loss on one frame's pose moves that frame's twist only."""
         xi = self.pose_twists * self.pose_free
         xi = torch.gather(xi, 1, self.twist_index[..., None].expand(-1, -1, 6))
-        if bool(self.pose_mean_gauge.any()):
-            xi = torch.where(self.pose_mean_gauge[:, None, None], xi - xi.mean(1, keepdim=True), xi)
-        return xi
+        centred = xi - xi.mean(1, keepdim=True).detach()
+        return torch.where(self.pose_mean_gauge[:, None, None], centred, xi)
 
     def field_parameters(self):
         return [p for n, p in self.named_parameters() if n != "pose_twists"]

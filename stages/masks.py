@@ -13,6 +13,8 @@ flow at the arm's edge on another object cannot become the poked object's first 
 The pixels of every other object's last mask (its proposal before its first) are left out of
 the poked object's flow and of its depth completion: objects resting against each other form
 one above-table region, which the completion would otherwise hand whole to the poked one.
+Last, a frame's mask far smaller than its object's usual mask (``min_mask_share`` of the
+median) is dropped: such a sliver is the strip the pusher uncovers as it lifts away.
 Label PNGs: 0 = none, k + 1 = proposal k.
 
 The robot mask (dilated by a margin, since flow bleeds past the arm's edge) is removed from
@@ -53,6 +55,12 @@ class MaskParams:
     seed_with_proposal: bool = True
     # leave the other objects' last masks out of the poked object's flow and completion
     exclude_other_objects: bool = True
+    # a frame's mask under this share of its object's median mask area (over the frames that
+    # have one) is dropped (0 = keep every mask): as the pusher lifts off, the sliver of the
+    # object it uncovers carries the pusher's flow, not the object's motion (the default
+    # scene's duck got 73-121 px masks, against its median 2335, in four frames after its last
+    # push, and pose_init chained a 14 deg step from them)
+    min_mask_share: float = 0.25
 
 
 def poke_windows(events: list[dict]) -> list[tuple[int, int, int]]:
@@ -246,8 +254,40 @@ def run(ctx) -> None:
                 previous[owner] = keep
                 counts[owner] = counts.get(owner, 0) + 1
         iio.imwrite(out / f"{t:06d}.png", labels)
+    slivers = drop_small_masks(out, kept, p.min_mask_share)
+    for pid, frames in slivers.items():
+        counts[pid] -= len(frames)
+        ctx.log.info("proposal %s: masks dropped as slivers (under %.0f%% of its median area) at frames %s",
+                     pid, 100 * p.min_mask_share, frames)
     ctx.metrics["frames"] = len(kept)
-    ctx.metrics["frames_with_mask"] = {str(k): v for k, v in sorted(counts.items())}
+    ctx.metrics["frames_with_mask"] = {str(k): v for k, v in sorted(counts.items()) if v}
+    ctx.metrics["sliver_masks_dropped"] = {str(k): v for k, v in sorted(slivers.items())}
+
+
+def drop_small_masks(folder, frames: list[int], min_share: float) -> dict[int, list[int]]:
+    """Clear, in the label PNGs ``folder/{t:06d}.png`` of ``frames``, each object's mask whose
+    area is under ``min_share`` of that object's median area over the frames where it has one;
+    returns {proposal id: the frames cleared}."""
+    import imageio.v3 as iio
+    import numpy as np
+
+    if min_share <= 0:
+        return {}
+    labels = {t: iio.imread(folder / f"{t:06d}.png") for t in frames}
+    areas: dict[int, dict[int, int]] = {}
+    for t, lab in labels.items():
+        values, sizes = np.unique(lab[lab > 0], return_counts=True)
+        for v, a in zip(values.tolist(), sizes.tolist()):
+            areas.setdefault(v, {})[t] = a
+    dropped: dict[int, list[int]] = {}
+    for v, by_frame in areas.items():
+        floor = min_share * float(np.median(list(by_frame.values())))
+        for t, a in by_frame.items():
+            if a < floor:
+                labels[t][labels[t] == v] = 0
+                iio.imwrite(folder / f"{t:06d}.png", labels[t])
+                dropped.setdefault(v - 1, []).append(t)
+    return {k: sorted(v) for k, v in sorted(dropped.items())}
 
 
 STAGE = Stage(

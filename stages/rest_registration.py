@@ -7,9 +7,8 @@ first pose (the caller's model, e.g. its proposal cluster from before any poke) 
 scene points around the object's predicted place, starting from the previous registered
 segment's correction (carried in the world frame). Each registered
 segment's points join the model. Each segment is registered at its middle frame, or at the
-frame of ``candidate_frames`` evenly spaced ones that shows most of the object (the pusher
-may still cover it at the middle frame; on the default scene that changed no outcome and
-moved the init errors by noise, within 0.2 deg, so the default is the middle frame).
+one of ``candidate_frames`` evenly spaced ones (the middle one among them) where ICP fits
+best: the pusher may still cover the object at the middle frame as it lifts away.
 A segment that cannot be registered (too few points, a poor fit) falls back on the table: an
 object pushed across a table keeps its support face unless it topples, so its pose relative to
 the first segment is a turn about the table normal and a slide along the table. The carried
@@ -44,7 +43,10 @@ class RestRegistrationParams:
     max_shift_m: float = 0.01  # ICP moving the model's centroid more keeps only its rotation
     model_voxel_m: float = 0.003
     normal_radius_m: float = 0.01  # the target's normals for point-to-plane ICP
-    candidate_frames: int = 1  # frames of a segment tried for its registration (evenly spaced; 1 = the middle one)
+    # frames of a segment tried for its registration (evenly spaced; 1 = the middle one); the
+    # one whose ICP fits best (inlier share of the model) is kept: at the middle frame the
+    # pusher may still cover the object (the default scene's duck after its last push)
+    candidate_frames: int = 3
     upright_fallback: bool = True  # an unregistered segment keeps its support face on the table
     max_tilt_deg: float = 20.0  # a carried tilt above this may be a topple: no fallback
 
@@ -129,7 +131,7 @@ def register_rest_segments(track: np.ndarray, kept: list[int], model_object: np.
     model_object (N, 3): the object's points in its own frame, seen at the first segment's
     pose. scene_points(t) -> (M, 3): world points of frame t that may be the object (robot and
     table removed). Each segment is registered at its middle frame, or at the one of
-    ``p.candidate_frames`` evenly spaced frames with the most target points.
+    ``p.candidate_frames`` evenly spaced frames where ICP's fitness is highest.
     up (3,): the table's unit normal in the world, for the upright fallback (None: no fallback).
     """
     from scipy.spatial import cKDTree  # here, not at the top: every `poke` command imports this module
@@ -148,20 +150,22 @@ def register_rest_segments(track: np.ndarray, kept: list[int], model_object: np.
         guess = C_world @ track[seg[0]]
         model_w = transform_points(guess, model)
         model_tree = cKDTree(model_w)
-        best = None
+        best = None  # (fitness, target points, frame, target, C)
         for t in candidate_frames(seg, p.candidate_frames):
             points = scene_points(t)
             near = model_tree.query(points, distance_upper_bound=p.crop_m)[0] < p.crop_m if len(points) else np.zeros(0, bool)
-            if best is None or near.sum() > len(best[1]):
-                best = (t, points[near])
-        t, target = best
+            target, C, fitness = points[near], np.eye(4), 0.0
+            if len(target) >= p.min_points:
+                for radius in (p.crop_m, p.crop_m / 2, p.crop_m / 4):
+                    C, fitness, _ = icp(model_w, target, C, radius, point_to_plane=True, normal_radius=p.normal_radius_m)
+            if best is None or (fitness, len(target)) > best[:2]:
+                best = (fitness, len(target), t, target, C)
+        res_fitness, _, t, target, C = best
         res = SegmentResult(seg[0], seg[-1], len(target), frame=t)
         if len(target) < p.min_points:
             res.outcome = "too few points"
         else:
-            C = np.eye(4)
-            for radius in (p.crop_m, p.crop_m / 2, p.crop_m / 4):
-                C, res.fitness, _ = icp(model_w, target, C, radius, point_to_plane=True, normal_radius=p.normal_radius_m)
+            res.fitness = res_fitness
             centroid = model_w.mean(axis=0)
             res.rotation_deg = float(np.degrees(rotation_angle(C[:3, :3])))
             res.shift_m = float(np.linalg.norm(C[:3, :3] @ centroid + C[:3, 3] - centroid))

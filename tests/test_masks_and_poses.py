@@ -196,3 +196,26 @@ def test_an_objects_first_mask_must_lie_near_its_proposal():
     ours = object_components(moving, seed, 20, 20)
     assert ours[r, c] and not ours[:, 110:].any()
     assert object_components(moving, None, 20, 20)[20, 140]  # without the seed the far flow wins
+
+
+def test_a_mask_far_below_its_objects_median_area_is_dropped_as_a_sliver(tmp_path):
+    import imageio.v3 as iio
+
+    from stages.masks import drop_small_masks
+
+    # object 1 (label 2): 400 px in four frames, a 30 px sliver in the fifth; object 0
+    # (label 1): 100 px everywhere, small but its own usual size
+    for t in range(5):
+        lab = np.zeros((60, 80), np.uint8)
+        lab[:10, :10] = 1
+        if t < 4:
+            lab[20:40, 20:40] = 2
+        else:
+            lab[20:23, 20:30] = 2
+        iio.imwrite(tmp_path / f"{t:06d}.png", lab)
+    assert drop_small_masks(tmp_path, list(range(5)), 0.0) == {}
+    assert (iio.imread(tmp_path / "000004.png") == 2).sum() == 30
+    assert drop_small_masks(tmp_path, list(range(5)), 0.25) == {1: [4]}
+    last = iio.imread(tmp_path / "000004.png")
+    assert (last == 2).sum() == 0 and (last == 1).sum() == 100
+    assert (iio.imread(tmp_path / "000003.png") == 2).sum() == 400

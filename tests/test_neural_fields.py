@@ -373,6 +373,12 @@ def test_an_object_whose_first_pose_covers_few_frames_is_centred_on_its_mean_twi
     assert float(x[0].mean()) == pytest.approx(0.0, abs=1e-6)
     # object 1: frame 0's twist (shared by frames 1 and 2) held at zero whatever it says
     assert x[1].tolist() == pytest.approx([0.0, 0.0, 0.0, 0.03, 0.03], abs=1e-6)
+    # the mean is a constant to the gradient: a loss on frame 3's pose moves frame 3's twist
+    # alone, not every frame's by -1/F of it (Adam would then move frames no ray touched)
+    scene.object_poses()[0, 3, 0, 3].backward()
+    g = scene.pose_twists.grad[0, :, 0]
+    assert g[3] != 0.0 and g[[0, 1, 2, 4]].abs().max() == 0.0
+    scene.pose_twists.grad = None
     # the gauge is part of the checkpoint: a loaded scene gives the same poses
     p = SimpleNamespace(object_field=ObjectFieldParams(), background_field=BackgroundFieldParams())
     boxes = {0: ([-0.05] * 3, [0.05] * 3), 1: ([-0.05] * 3, [0.05] * 3)}

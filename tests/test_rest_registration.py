@@ -150,3 +150,28 @@ def test_a_segment_is_registered_where_the_object_is_seen_best(scene):
     seg = result.segments[0]
     assert seg.frame in (20, 39) and seg.outcome == "registered"
     assert np.degrees(rotation_angle(result.track[30][:3, :3].T @ truth[30][:3, :3])) < 0.3
+
+
+def test_the_frame_kept_is_the_one_icp_fits_best_not_the_one_with_most_points(scene):
+    model, truth, track, scene_points = scene
+    # at frames 21-38 the pusher hides half the block and its own points crowd in beside it:
+    # more points near the predicted block than the whole block gives, yet half the model
+    # finds no match there
+    pusher = np.random.default_rng(2).uniform([0.0, -0.01, 0.0], [0.01, 0.01, 0.08], (6000, 3))
+
+    def crowded(t):
+        points = scene_points(t)
+        if not 21 <= t <= 38:
+            return points
+        kept = points[points[:, 0] > 0.65]
+        return np.vstack([kept, pusher + [0.655, 0.12, 0.0]])
+
+    p = RestRegistrationParams(min_points=500, candidate_frames=3)
+    result = register_rest_segments(track, list(range(40)), model, crowded, p)
+    seg = result.segments[0]
+    assert seg.frame in (20, 39) and seg.outcome == "registered" and seg.fitness > 0.9
+    assert np.degrees(rotation_angle(result.track[30][:3, :3].T @ truth[30][:3, :3])) < 0.3
+    # at its middle frame alone the fit is worse
+    middle = register_rest_segments(track, list(range(40)), model, crowded,
+                                    RestRegistrationParams(min_points=500, candidate_frames=1)).segments[0]
+    assert middle.frame == 30 and middle.fitness < seg.fitness
