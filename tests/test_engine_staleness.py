@@ -122,7 +122,9 @@ def test_status_explains_each_reason(toy):
 
 
 def test_parallel_jobs_run_independent_stages_at_once(toy):
-    toy.write("configs/slow.yaml", "slow:\n  sleep_s: 1.5\n")
+    # 4 s each: the second worker process is spawned on demand and must start (imports
+    # included) before the first job ends, which takes over a second on a loaded 2-core machine
+    toy.write("configs/slow.yaml", "slow:\n  sleep_s: 4.0\n")
     toy.write("toy/slow2.py", """
         from pipeline import Stage
         from toy.slow import SlowParams, run
@@ -130,13 +132,19 @@ def test_parallel_jobs_run_independent_stages_at_once(toy):
         STAGE = Stage(name="slow2", run=run, inputs={"numbers": "source.numbers"},
                       params={"slow": SlowParams}, outputs={"done": "done.txt"})
     """)
-    import time
+    import json
 
-    t0 = time.monotonic()
     proc = toy.poke("run", "slow", "slow2", "-j", "2", "-c", "configs/slow.yaml")
-    elapsed = time.monotonic() - t0
     assert sorted(ran(proc)) == ["slow", "slow2", "source"]
-    assert elapsed < 1.5 * 2 + 2.5, elapsed  # the two 1.5 s sleeps overlapped
+    # the two sleeps overlapped: each started before the other finished (the stages'
+    # own clocks, so a loaded machine does not fail it)
+    spans = {}
+    for stage in ("slow", "slow2"):
+        manifest = json.loads((toy.store / stage / toy.versions(stage)[0] / "manifest.json").read_text())
+        spans[stage] = (manifest["started"], manifest["finished"])
+    (a0, a1), (b0, b1) = spans["slow"], spans["slow2"]
+    assert a1 - a0 >= 4.0 and b1 - b0 >= 4.0
+    assert a0 < b1 and b0 < a1, spans
     log = (toy.store / "slow" / toy.versions("slow")[0] / "log.txt").read_text()
     assert "input numbers = source@" in log
     assert "warm-up: 3 step in" in log  # the progress bar leaves a summary in the log
