@@ -91,9 +91,11 @@ class DecomposedScene(nn.Module):
     def render(self, origins: torch.Tensor, dirs: torch.Tensor, frames: torch.Tensor, counts,
                depth_hint: torch.Tensor | None = None, generator: torch.Generator | None = None,
                jitter: bool = True, with_background: bool = True, with_objects: bool = True,
-               object_colour_one: bool = False) -> dict:
+               object_colour_one: bool = False, with_colour: bool = True) -> dict:
         """Render rays (origins, dirs: (R, 3) world, dirs with camera-z component 1) of frames (R,).
-        ``counts`` (a ``reconstruct.SampleCounts``) sets the samples per ray.
+        ``counts`` (a ``reconstruct.SampleCounts``) sets the samples per ray. ``with_colour``
+        False: densities only, no radiance is evaluated and ``rgb`` is None (masks and depth
+        need no colour, and the (fields, rays, samples, 3) colours are most of the work).
 
         Returns composite()'s dict plus, per object, the samples inside its box (for the
         sparsity and Eikonal losses): ``object_samples`` = [(ray index (M,), t (M,),
@@ -130,7 +132,7 @@ class DecomposedScene(nn.Module):
         S = t.shape[1]
         n_fields = 1 + len(self.objects)
         sigmas = torch.zeros(n_fields, R, S, device=t.device)
-        colours = torch.zeros(n_fields, R, S, 3, device=t.device)
+        colours = torch.zeros(n_fields, R, S, 3, device=t.device) if with_colour else None
         if with_background:
             x = (origins[:, None] + t[..., None] * dirs[:, None]).reshape(-1, 3)
             inside = bg.inside(x)
@@ -138,7 +140,8 @@ class DecomposedScene(nn.Module):
             if len(idx):
                 s_b, c_b = bg(x[idx])
                 sigmas[0].view(-1)[idx] = s_b
-                colours[0].view(-1, 3)[idx] = c_b
+                if with_colour:
+                    colours[0].view(-1, 3)[idx] = c_b
         object_samples = []
         for k, obj in enumerate(active):
             if spans[k] is None:
@@ -155,17 +158,20 @@ class DecomposedScene(nn.Module):
                 state = self._occupancy_at(k, xo)
                 interior = state == 2
                 sigmas[k + 1][ray_i[interior], samp_i[interior]] = 1.0 / obj.beta()
-                if object_colour_one:
+                if object_colour_one and with_colour:
                     colours[k + 1][ray_i[interior], samp_i[interior]] = 1.0
                 band = state == 1
                 ray_i, samp_i, xo = ray_i[band], samp_i[band], xo[band]
                 if len(ray_i) == 0:
                     object_samples.append(None)
                     continue
-            vd = d_obj[k][ray_i] / d_obj[k][ray_i].norm(dim=-1, keepdim=True)
-            _, s_k, c_k = obj(xo, vd)
+            if with_colour:
+                vd = d_obj[k][ray_i] / d_obj[k][ray_i].norm(dim=-1, keepdim=True)
+                _, s_k, c_k = obj(xo, vd)
+                colours[k + 1][ray_i, samp_i] = torch.ones_like(c_k) if object_colour_one else c_k
+            else:
+                s_k = obj.density(xo)
             sigmas[k + 1][ray_i, samp_i] = s_k
-            colours[k + 1][ray_i, samp_i] = torch.ones_like(c_k) if object_colour_one else c_k
             t_i = t[ray_i, samp_i]
             t_next = torch.cat([t[:, 1:], t[:, -1:]], -1)[ray_i, samp_i]
             interval = (torch.minimum(t_next, tf[ray_i]) - t_i).clamp_min(0) * norms[ray_i]

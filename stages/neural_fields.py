@@ -167,6 +167,10 @@ class ObjectSDF(nn.Module):
         """(N,) signed distances (metres) at object-frame points (N, 3)."""
         return self._features(x)[0]
 
+    def density(self, x: torch.Tensor) -> torch.Tensor:
+        """(N,) VolSDF density (1/m) at object-frame points (N, 3), without the radiance."""
+        return volsdf_density(self.sdf(x), self.beta())
+
     def forward(self, x: torch.Tensor, view_dirs: torch.Tensor):
         """Object-frame points (N, 3) and unit viewing directions (N, 3) in the object frame ->
         (sdf (N,), density (N,) 1/m, rgb (N, 3) in [0, 1])."""

@@ -638,7 +638,7 @@ def render_rays_chunked(scene, origins, dirs, frames, counts, chunk=32768, depth
         hint = None if depth_hint is None else depth_hint[s:s + chunk]
         o = scene.render(origins[s:s + chunk], dirs[s:s + chunk], frames[s:s + chunk], counts, jitter=False,
                          depth_hint=hint, **kw)
-        outs.append({k: v for k, v in o.items() if k in ("rgb", "depth", "opacity", "field_opacity")})
+        outs.append({k: v for k, v in o.items() if k in ("rgb", "depth", "opacity", "field_opacity") and v is not None})
     return {k: torch.cat([o[k] for o in outs], dim=-1 if k == "field_opacity" else 0) for k in outs[0]}
 
 
@@ -659,8 +659,9 @@ def projected_box_rect(T_world_object: np.ndarray, lo, hi, data: TrainingData, p
 
 
 def render_object_masks(scene, data: TrainingData, i: int, counts, device, arm_depth=None, threshold=0.5):
-    """(H, W) uint8 labels of kept frame ``i`` rendered as in the paper: objects' radiance 1,
-    background density 0; label k + 1 where object k's opacity exceeds ``threshold``. Pixels
+    """(H, W) uint8 labels of kept frame ``i`` rendered as in the paper: background density 0
+    and each object's radiance 1, which renders its opacity, so only the densities are
+    evaluated (no radiance); label k + 1 where object k's opacity exceeds ``threshold``. Pixels
     where the arm (rendered depth ``arm_depth``, H x W metres, inf = none) is in front of the
     object are 0 (the arm occludes it)."""
     w, h = data.size
@@ -685,7 +686,7 @@ def _label_pixels(scene, data, i, counts, device, vv, uu, labels, arm_depth, thr
     dirs = data.dirs[vv, uu].to(device)
     out = render_rays_chunked(scene, data.origin.to(device).expand(len(dirs), 3), dirs,
                               torch.full((len(dirs),), i, dtype=torch.long, device=device), counts,
-                              with_background=False, object_colour_one=True)
+                              with_background=False, with_colour=False)
     op = out["field_opacity"][1:].cpu().numpy()  # (K, N)
     best = op.argmax(0)
     on = op.max(0) > threshold
@@ -736,7 +737,7 @@ def write_previews(scene, data: TrainingData, p, device, out: Path, step: int = 
         depth_obs = data.depth[i][vv, uu]
         o = render_rays_chunked(scene, data.origin.to(device).expand(len(dirs), 3), dirs,
                                 torch.full((len(dirs),), i, dtype=torch.long, device=device), p.samples,
-                                depth_hint=depth_obs.to(device))
+                                depth_hint=depth_obs.to(device), chunk=16384)
         rgb = (o["rgb"].clamp(0, 1).cpu().numpy().reshape(*shape, 3) * 255).astype(np.uint8)
         obs = data.rgb[i][vv, uu].numpy().reshape(*shape, 3)
         lo, hi = np.percentile(data.z_max.numpy()[data.z_max.numpy() > 0], [1, 99])

@@ -36,12 +36,12 @@ def stratified_samples(t_near: torch.Tensor, t_far: torch.Tensor, count: int, ge
     return t_near[:, None] + (t_far - t_near)[:, None] * frac
 
 
-def composite(t: torch.Tensor, dir_norms: torch.Tensor, sigmas: torch.Tensor, colours: torch.Tensor,
+def composite(t: torch.Tensor, dir_norms: torch.Tensor, sigmas: torch.Tensor, colours: torch.Tensor | None,
               last_delta_m: float = 1e-3) -> dict:
     """Render fields sampled at sorted depths ``t`` (R, S).
 
-    sigmas: (F, R, S) densities (1/m) of F fields; colours: (F, R, S, 3).
-    Returns rgb (R, 3), depth (R,) (the expected t), opacity (R,), field_opacity (F, R),
+    sigmas: (F, R, S) densities (1/m) of F fields; colours: (F, R, S, 3), or None (then rgb
+    is None). Returns rgb (R, 3), depth (R,) (the expected t), opacity (R,), field_opacity (F, R),
     weights (R, S) (T_i alpha_i), transmittance (R, S) (T_i: the share of the ray reaching
     sample i)."""
     delta = torch.cat([t[:, 1:] - t[:, :-1], torch.full_like(t[:, :1], last_delta_m)], -1) * dir_norms[:, None]
@@ -51,6 +51,6 @@ def composite(t: torch.Tensor, dir_norms: torch.Tensor, sigmas: torch.Tensor, co
     weights = trans * alpha
     share = sigmas / sigma_bar.clamp_min(1e-10)  # sigma_k / sigma_bar
     field_weights = weights[None] * share  # (F, R, S)
-    rgb = (field_weights[..., None] * colours).sum((0, 2))
+    rgb = None if colours is None else (field_weights[..., None] * colours).sum((0, 2))
     return {"rgb": rgb, "depth": (weights * t).sum(-1), "opacity": weights.sum(-1),
             "field_opacity": field_weights.sum(-1), "weights": weights, "transmittance": trans}

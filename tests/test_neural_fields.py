@@ -224,6 +224,40 @@ def test_object_field_starts_as_a_sphere_and_objects_move_with_their_poses():
     assert float(depth[1]) == pytest.approx(0.8 - 0.025, abs=0.003)
 
 
+@pytest.mark.parametrize("occupancy", [False, True])
+def test_rendering_without_colour_gives_the_same_opacities_and_depth(occupancy):
+    """The masks' render path (no radiance evaluated) against the full one: two objects, one
+    pushed, and the background, rays crossing both, with and without occupancy skipping."""
+    torch.manual_seed(0)
+    p = ObjectFieldParams()
+    objects = [ObjectSDF([-0.05] * 3, [0.05] * 3, p), ObjectSDF([-0.04] * 3, [0.04] * 3, p)]
+    bg = BackgroundField([-1.0] * 3, [1.0] * 3, BackgroundFieldParams())
+    T = torch.eye(4).repeat(2, 2, 1, 1)
+    T[1, :, 0, 3], T[1, :, 1, 3] = 0.2, -0.06
+    T[0, 1, 1, 3] = 0.03
+    scene = DecomposedScene(bg, objects, T)
+    o = torch.tensor([-0.5, 0.01, 0.0]).expand(64, 3)
+    dirs = torch.cat([torch.ones(64, 1), torch.linspace(-0.12, 0.12, 64)[:, None], torch.zeros(64, 1)], 1)
+    frames = torch.arange(64) % 2
+    counts = SampleCounts(background=8, near_depth=0, object=48)
+    with torch.no_grad():
+        for obj in objects:
+            obj.log_beta.fill_(math.log(0.002))
+        if occupancy:
+            scene.update_occupancy()
+        renders = {}
+        for with_background in (False, True):
+            renders[with_background] = full = scene.render(o, dirs, frames, counts, jitter=False, with_background=with_background)
+            bare = scene.render(o, dirs, frames, counts, jitter=False, with_background=with_background,
+                                with_colour=False)
+            assert bare["rgb"] is None and full["rgb"].shape == (64, 3)
+            for key in ("opacity", "depth", "field_opacity"):
+                assert torch.equal(bare[key], full[key]), key
+    # the rays cross both objects' surfaces: the comparison is not between two empty renders
+    alone = renders[False]["field_opacity"]
+    assert (alone[1] > 0.5).sum() > 5 and (alone[2] > 0.5).sum() > 5
+
+
 def test_ray_sampler_draws_a_batch_from_a_few_frames():
     F_, H, W = 50, 10, 10
     labels = np.zeros((F_, H, W), np.uint8)
