@@ -42,6 +42,11 @@ class PoseInitParams:
     # then the flow's step is kept
     icp_at_image_border: bool = False
     table_clearance_m: float = 0.004  # scene points this close to the table plane are the table
+    # each moving frame's pose becomes the Savitzky-Golay average of the kept frames within
+    # this many kept frames of it (stages.track_smoothing; 0 = off): the chained steps are
+    # noisy where the pusher covers a small object, the pushed object's motion is smooth
+    motion_smoothing_frames: int = 2
+    motion_smoothing_order: int = 2  # the fit's degree: 2 follows a push's acceleration
     rest_registration: RestRegistrationParams = field(default_factory=RestRegistrationParams)
 
 
@@ -58,6 +63,7 @@ def run(ctx) -> None:
     from stages.recording import Recording
     from stages.registration import icp, ransac_rigid, scene_flow_correspondences, visible_in_depth, voxel_merge
     from stages.rest_registration import register_rest_segments
+    from stages.track_smoothing import smooth_motion_frames
 
     p: PoseInitParams = ctx.params.pose_init
     rec = Recording(ctx.inputs["recording"])
@@ -160,6 +166,8 @@ def run(ctx) -> None:
             stats[str(obj)]["rest_segments"] = [r.as_dict() for r in result.segments]
             ctx.log.info("object %s: rest segments %s", obj, ", ".join(
                 f"{r.first}-{r.last} {r.outcome} ({r.rotation_deg:.1f} deg)" for r in result.segments) or "none")
+        tracks[obj] = smooth_motion_frames(tracks[obj], kept, p.motion_smoothing_frames, p.rest_registration.min_frames,
+                                           p.motion_smoothing_order)
     from stages.pose_tracks import write_pose_tracks
 
     write_pose_tracks(ctx.outputs["poses"], tracks, rec.stamps_ns(),
