@@ -91,7 +91,7 @@ class DecomposedScene(nn.Module):
     def render(self, origins: torch.Tensor, dirs: torch.Tensor, frames: torch.Tensor, counts,
                depth_hint: torch.Tensor | None = None, generator: torch.Generator | None = None,
                jitter: bool = True, with_background: bool = True, with_objects: bool = True,
-               object_colour_one: bool = False, with_colour: bool = True) -> dict:
+               with_colour: bool = True) -> dict:
         """Render rays (origins, dirs: (R, 3) world, dirs with camera-z component 1) of frames (R,).
         ``counts`` (a ``reconstruct.SampleCounts``) sets the samples per ray. ``with_colour``
         False: densities only, no radiance is evaluated and ``rgb`` is None (masks and depth
@@ -158,8 +158,6 @@ class DecomposedScene(nn.Module):
                 state = self._occupancy_at(k, xo)
                 interior = state == 2
                 sigmas[k + 1][ray_i[interior], samp_i[interior]] = 1.0 / obj.beta()
-                if object_colour_one and with_colour:
-                    colours[k + 1][ray_i[interior], samp_i[interior]] = 1.0
                 band = state == 1
                 ray_i, samp_i, xo = ray_i[band], samp_i[band], xo[band]
                 if len(ray_i) == 0:
@@ -168,7 +166,7 @@ class DecomposedScene(nn.Module):
             if with_colour:
                 vd = d_obj[k][ray_i] / d_obj[k][ray_i].norm(dim=-1, keepdim=True)
                 _, s_k, c_k = obj(xo, vd)
-                colours[k + 1][ray_i, samp_i] = torch.ones_like(c_k) if object_colour_one else c_k
+                colours[k + 1][ray_i, samp_i] = c_k
             else:
                 s_k = obj.density(xo)
             sigmas[k + 1][ray_i, samp_i] = s_k

@@ -4,9 +4,11 @@ The chained steps of ``pose_init`` are noisy where an object moves: on the defau
 duck, pushed by about 0.2 deg a frame, got steps of 0.4-3.6 deg (the pusher covers much of a
 small object, and one frame's flow and ICP see few of its points). The true motion of a pushed
 object is smooth over a few frames at the camera's rate, so each moving frame's pose is
-replaced by the average of the poses of the kept frames around it: positions by their mean,
-rotations by the normalised mean of their unit quaternions (signs aligned to the frame's
-own), a close approximation of the rotation average for the few degrees a window spans.
+replaced by the Savitzky-Golay average of the poses of the kept frames around it (the
+weights of a local polynomial fit, degree 2 by default, which follows a push's acceleration):
+positions by their weighted mean, rotations by the normalised weighted mean of their unit
+quaternions (signs aligned to the frame's own), a close approximation of the rotation
+average for the few degrees a window spans.
 Rest frames (runs of at least ``min_rest_frames`` kept frames at one pose, registered by
 ``stages.rest_registration``) are left as they are; they take part in the averages of the
 moving frames next to them.

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from stages.geometry import make_transform, matrix_to_quat, quat_to_matrix, rotation_angle, rotation_about_z
 from stages.track_smoothing import average_pose, smooth_motion_frames
@@ -21,10 +20,12 @@ def test_the_average_of_poses_symmetric_about_one_is_that_pose_whatever_the_quat
     avg = average_pose(T, reference=1)
     assert np.degrees(rotation_angle(avg[:3, :3].T @ centre[:3, :3])) < 1e-6
     assert np.allclose(avg[:3, 3], centre[:3, 3])
-    # q and -q are the same rotation: flipping one pose's quaternion sign changes nothing
+    # q and -q are the same rotation; the signs are aligned to the reference's, so which
+    # pose is the reference does not matter, even when one's quaternion has the other sign
     q = matrix_to_quat(T[0, :3, :3])
     assert np.allclose(quat_to_matrix(-q), T[0, :3, :3])
     assert np.allclose(average_pose(T, reference=0), avg)
+    assert np.allclose(average_pose(T, reference=2), avg)
 
 
 def test_smoothing_cuts_a_moving_objects_step_noise_and_leaves_rests_and_dropped_frames_as_they_are():
