@@ -135,7 +135,12 @@ class DecomposedScene(nn.Module):
         colours = torch.zeros(n_fields, R, S, 3, device=t.device) if with_colour else None
         if with_background:
             x = (origins[:, None] + t[..., None] * dirs[:, None]).reshape(-1, 3)
-            inside = bg.inside(x)
+            # a sample at the depth of the next one has a zero-length interval: whatever its
+            # density, its opacity is exactly 0 and no gradient reaches it. A ray that misses
+            # an object's box has all of that box's samples at the background's far end
+            # (half of a training batch's samples on the default scene), so they are skipped
+            spaced = torch.cat([t[:, 1:] > t[:, :-1], torch.ones_like(t[:, :1], dtype=torch.bool)], -1)
+            inside = bg.inside(x) & spaced.reshape(-1)
             idx = inside.nonzero()[:, 0]
             if len(idx):
                 s_b, c_b = bg(x[idx])

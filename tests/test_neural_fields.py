@@ -258,6 +258,54 @@ def test_rendering_without_colour_gives_the_same_opacities_and_depth(occupancy):
     assert (alone[1] > 0.5).sum() > 5 and (alone[2] > 0.5).sum() > 5
 
 
+def test_background_skips_zero_length_samples_and_renders_the_same():
+    """Rays that miss an object's box stack its samples at the background's far end, and rays
+    without depth their near-depth samples: the background is evaluated only where a sample's
+    interval has length, and colour, depth and the background's gradients are those of
+    compositing the background evaluated at every sample."""
+    torch.manual_seed(0)
+    obj = ObjectSDF([-0.05] * 3, [0.05] * 3, ObjectFieldParams())
+    bg = BackgroundField([-1.0] * 3, [1.0] * 3, BackgroundFieldParams())
+    with torch.no_grad():
+        for g in bg.encoding.grids:
+            g.uniform_(-1.0, 1.0)  # a background with structure, so the gradients are not trivial
+        obj.colour_net[-1].weight.zero_()
+        obj.colour_net[-1].bias.zero_()  # the object's radiance: 0.5 everywhere
+    scene = DecomposedScene(bg, [obj], torch.eye(4).expand(1, 1, 4, 4).clone())
+    o = torch.tensor([-0.5, 0.01, 0.0]).expand(64, 3)
+    dirs = torch.cat([torch.ones(64, 1), torch.linspace(-0.6, 0.6, 64)[:, None], torch.zeros(64, 1)], 1)
+    frames = torch.zeros(64, dtype=torch.long)
+    depth = torch.where(torch.arange(64) % 3 == 0, torch.zeros(64), torch.full((64,), 0.7))
+    counts = SampleCounts(background=8, near_depth=4, object=16)
+    evaluated = []
+    hook = bg.register_forward_hook(lambda m, args, out: evaluated.append(args[0].shape[0]))
+    out = scene.render(o, dirs, frames, counts, depth_hint=depth, jitter=False)
+    hook.remove()
+    (out["rgb"].sum() + out["depth"].sum()).backward()
+    grads = [g.grad.clone() for g in bg.parameters()]
+    bg.zero_grad()
+
+    t, norms = out["t"].detach(), dirs.norm(dim=-1)
+    x = (o[:, None] + t[..., None] * dirs[:, None]).reshape(-1, 3)
+    sigma_b, colour_b = bg(x)  # every sample is inside the background's box
+    misses = (t[:, -1:] == t).sum(1) > 1
+    assert misses.sum() > 10 and evaluated[0] < 0.8 * x.shape[0]  # the case is exercised
+    sigmas = torch.stack([sigma_b.view(64, -1), out["field_opacity"].new_zeros(t.shape)])
+    colours = torch.stack([colour_b.view(64, -1, 3), colour_b.new_full((*t.shape, 3), 0.5)])
+    # the object's samples as rendered: its density enters both composites alike
+    ray_i, _, s_k, _, samp_i, _ = out["object_samples"][0]
+    sigmas[1][ray_i, samp_i] = s_k.detach()
+    ref = composite(t, norms, sigmas, None)
+    assert torch.allclose(out["depth"].detach(), ref["depth"], atol=1e-6)
+    assert torch.allclose(out["opacity"].detach(), ref["opacity"], atol=1e-6)
+    ref_rgb = (ref["weights"][None, ..., None] * (sigmas / sigmas.sum(0).clamp_min(1e-10))[..., None]
+               * colours).sum((0, 2))
+    assert torch.allclose(out["rgb"].detach(), ref_rgb, atol=1e-6)
+    (ref_rgb.sum() + ref["depth"].sum()).backward()
+    for g, g_ref in zip(grads, (p.grad for p in bg.parameters())):
+        assert torch.allclose(g, g_ref, atol=1e-6, rtol=1e-5)
+
+
 def test_ray_sampler_draws_a_batch_from_a_few_frames():
     F_, H, W = 50, 10, 10
     labels = np.zeros((F_, H, W), np.uint8)
