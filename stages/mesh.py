@@ -1,6 +1,7 @@
 """Stage ``mesh``: each object's surface from its trained VolSDF.
 
-Marching cubes of the SDF over the object's box at ``voxel_m``, small disconnected pieces
+Marching cubes of the SDF over the object's box at ``voxel_m`` (the sampled SDF smoothed by a
+Gaussian of ``sdf_smoothing_m`` first, against the grid encoding's facets), small disconnected pieces
 removed (pymeshlab), vertex colours = the radiance averaged over the viewing directions of
 the input frames (the paper). PLY and GLB in the object frame, a turntable preview each.
 
@@ -28,6 +29,14 @@ class MeshParams:
     # cut the SDF at the table plane (proposals' plane.json) as it lies in the object frame at
     # the first kept frame: nothing of an object standing on the table is below it
     clip_at_support_plane: bool = True
+    # standard deviation (m) of a Gaussian filter of the sampled SDF before marching cubes
+    # (0 = none, the paper's). The default grids' finest cells are 2 mm and their trilinear
+    # interpolation changes the SDF's gradient from cell to cell, so a well-seen flat face
+    # came out faceted: the box's top face, 0.5 mm flat (std), had normals 15 deg off (median).
+    # Measured on the default scene's checkpoint (reconstruct 723c14502842), N.C. box / duck /
+    # cat: 0.900 / 0.911 / 0.835 unfiltered, 0.936 / 0.922 / 0.851 at 1 mm, 0.942 / 0.925 /
+    # 0.855 at 2 mm (C.D. up by 0.0004 and 0.0014 at most); 1 mm is half a finest cell
+    sdf_smoothing_m: float = 0.001
 
 
 def viewing_directions(T_world_object, centre_object, cam_position, count: int):
@@ -61,7 +70,7 @@ def run(ctx) -> None:
     import numpy as np
     import torch
 
-    from stages.mesh_extraction import (above_plane, average_radiance_colours, extract_isosurface,
+    from stages.mesh_extraction import (average_radiance_colours, extract_isosurface, plane_sdf,
                                         remove_small_components, render_turntable, save_mesh)
     from stages.reconstruction import load_scene
 
@@ -87,10 +96,11 @@ def run(ctx) -> None:
                 return obj(torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32)),
                            torch.from_numpy(np.ascontiguousarray(d, dtype=np.float32)))[2].numpy()
 
+        cut = None
         if p.clip_at_support_plane:
-            normal, offset = support_plane_in_object_frame(poses[k][0], plane["normal"], plane["offset"])
-            sdf = above_plane(sdf, normal, offset)
-        mesh = extract_isosurface(sdf, lo, hi, p.voxel_m, progress=ctx.progress)
+            cut = plane_sdf(*support_plane_in_object_frame(poses[k][0], plane["normal"], plane["offset"]))
+        mesh = extract_isosurface(sdf, lo, hi, p.voxel_m, progress=ctx.progress, smoothing_m=p.sdf_smoothing_m,
+                                  intersect=cut)
         if mesh is None or len(mesh.faces) == 0:
             ctx.log.warning("object %s: its SDF has no zero level set in its box: no mesh", oid)
             stats[str(oid)] = {"faces": 0}

@@ -14,6 +14,7 @@ import numpy as np
 import pymeshlab
 import trimesh
 from PIL import Image
+from scipy.ndimage import gaussian_filter
 from skimage.measure import marching_cubes
 from tqdm import tqdm
 
@@ -42,22 +43,33 @@ def _grid_shape(bounds_min: np.ndarray, bounds_max: np.ndarray, voxel_m: float) 
     return tuple(int(n) for n in np.maximum(counts, 2))
 
 
+def plane_sdf(normal, offset: float) -> SdfFn:
+    """The signed distance (m) to the half-space n.x + offset >= 0 that the unit ``normal``
+    points into: -(n.x + offset), negative above the plane."""
+    n = np.asarray(normal, dtype=np.float64).reshape(3)
+    n = n / np.linalg.norm(n)
+
+    def below(points: np.ndarray) -> np.ndarray:
+        return -(points @ n.astype(points.dtype) + offset)
+
+    return below
+
+
 def above_plane(sdf_fn: SdfFn, normal, offset: float) -> SdfFn:
     """The signed distance of the shape ``sdf_fn`` cut by the plane n.x + offset = 0, keeping
     the side the unit ``normal`` points to: max(sdf, -(n.x + offset)). Its zero level set is the
     exact intersection (the value is a bound of the distance, not the distance, near the cut)."""
-    n = np.asarray(normal, dtype=np.float64).reshape(3)
-    n = n / np.linalg.norm(n)
+    half_space = plane_sdf(normal, offset)
 
     def clipped(points: np.ndarray) -> np.ndarray:
-        height = points @ n.astype(points.dtype) + offset
-        return np.maximum(_as_numpy(sdf_fn(points)), -height)
+        return np.maximum(_as_numpy(sdf_fn(points)), half_space(points))
 
     return clipped
 
 
 def extract_isosurface(sdf_fn: SdfFn, bounds_min, bounds_max, voxel_m: float,
-                       chunk: int = 2**18, progress=None) -> trimesh.Trimesh | None:
+                       chunk: int = 2**18, progress=None, smoothing_m: float = 0.0,
+                       intersect: SdfFn | None = None) -> trimesh.Trimesh | None:
     """Zero level set of a signed distance function, by marching cubes on a regular grid.
 
     sdf_fn: points (N, 3) float32 metres -> signed distances (N,), negative inside.
@@ -65,6 +77,13 @@ def extract_isosurface(sdf_fn: SdfFn, bounds_min, bounds_max, voxel_m: float,
     bounds_min with step voxel_m and covers bounds_max. The function is evaluated `chunk`
     points at a time, so memory stays bounded by the (float32) grid itself. ``progress``
     (like a stage's ``ctx.progress``) wraps the chunk loop; default: a plain tqdm bar.
+
+    ``smoothing_m`` > 0: the sampled distances are filtered by a Gaussian of that standard
+    deviation (metres) before the surface is extracted. A flat or linear stretch of the field
+    keeps its zero level set; ripples and kinks shorter than the filter (a trilinear grid's
+    cell-to-cell changes of gradient) are smoothed out, and convex edges round by about that
+    much. ``intersect``: a second shape (e.g. ``plane_sdf``) the result is cut by, max(d, d2),
+    after the filter, so the cut stays sharp.
 
     Returns a mesh with vertices in metres in the frame of the input points and faces wound
     so their normals point outwards (towards positive distance), or None when the grid holds
@@ -75,6 +94,7 @@ def extract_isosurface(sdf_fn: SdfFn, bounds_min, bounds_max, voxel_m: float,
     shape = _grid_shape(bounds_min, bounds_max, voxel_m)
     total = int(np.prod(shape))
     volume = np.empty(total, dtype=np.float32)
+    cut = np.empty(total, dtype=np.float32) if intersect is not None else None
 
     starts = range(0, total, chunk)
     if progress is not None and len(starts) >= _PROGRESS_MIN_CHUNKS:
@@ -90,12 +110,18 @@ def extract_isosurface(sdf_fn: SdfFn, bounds_min, bounds_max, voxel_m: float,
             raise ValueError(f"sdf_fn returned {values.shape[0]} values for {stop - start} points; "
                              "it must map (N, 3) points to (N,) signed distances")
         volume[start:stop] = values
+        if cut is not None:
+            cut[start:stop] = _as_numpy(intersect(points)).reshape(-1)
     volume = volume.reshape(shape)
 
     if not np.all(np.isfinite(volume)):
         bad = int(np.count_nonzero(~np.isfinite(volume)))
         raise ValueError(f"sdf_fn returned {bad} non-finite values on the {shape} grid; "
                          "check the field for NaNs (e.g. a diverged training run)")
+    if smoothing_m > 0:
+        volume = gaussian_filter(volume, smoothing_m / voxel_m, mode="nearest")
+    if cut is not None:
+        volume = np.maximum(volume, cut.reshape(shape))
     if not (volume.min() < 0.0 < volume.max()):
         return None
 

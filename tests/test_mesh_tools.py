@@ -13,6 +13,7 @@ from stages.mesh_extraction import (
     average_radiance_colours,
     above_plane,
     extract_isosurface,
+    plane_sdf,
     remove_small_components,
     render_turntable,
     save_mesh,
@@ -155,6 +156,35 @@ def test_a_sphere_cut_by_a_tilted_plane_keeps_the_cap_above_it_closed():
     on_plane = np.abs(height) < VOXEL / 2
     cut_radius = np.sqrt(RADIUS**2 - h**2)
     assert np.linalg.norm(mesh.vertices[on_plane] - (centre - h * n), axis=1).max() == pytest.approx(cut_radius, abs=VOXEL)
+
+
+def test_smoothing_the_sdf_removes_grid_scale_ripples_and_keeps_the_cut_sharp():
+    """A sphere whose SDF carries 0.4 mm ripples 3 mm long (a grid encoding's facets), cut by a
+    plane: a 1 mm Gaussian filter of the sampled SDF brings the normals back to the sphere's,
+    leaves the radius within 0.1 mm and the cut flat on the plane."""
+    centre, h = np.array([0.004, -0.002, 0.0]), 0.0193
+    n, offset = np.array([0.0, 0.0, 1.0]), h  # the plane z = -h
+
+    def rippled(points):
+        d = sphere_sdf(centre, RADIUS)(points)
+        return d + 0.0004 * np.sin(2 * np.pi * points[:, 0] / 0.003) * np.sin(2 * np.pi * points[:, 1] / 0.003)
+
+    lo, hi = [-0.06, -0.06, -0.03], [0.07, 0.06, 0.06]
+    voxel = 0.0005
+    meshes = {s: extract_isosurface(rippled, lo, hi, voxel, smoothing_m=s, intersect=plane_sdf(n, offset))
+              for s in (0.0, 0.001)}
+    for smoothing, mesh in meshes.items():
+        height = mesh.vertices @ n + offset
+        assert height.min() > -voxel / 10, smoothing  # nothing below the plane
+    sphere_part = {s: m.vertices[m.vertices @ n + offset > 0.003] for s, m in meshes.items()}
+    radial = {s: (v - centre) / np.linalg.norm(v - centre, axis=1, keepdims=True) for s, v in sphere_part.items()}
+    normals = {s: m.vertex_normals[m.vertices @ n + offset > 0.003] for s, m in meshes.items()}
+    cosine = {s: np.abs(np.sum(radial[s] * normals[s], axis=1)).mean() for s in meshes}
+    assert cosine[0.0] < 0.96 and cosine[0.001] > 0.995, cosine
+    assert np.abs(np.linalg.norm(sphere_part[0.001] - centre, axis=1) - RADIUS).max() < 1e-4
+    bottom = meshes[0.001].vertices[np.abs(meshes[0.001].vertices @ n + offset) < voxel / 2]
+    cut_radius = np.sqrt(RADIUS**2 - h**2)
+    assert np.linalg.norm(bottom[:, :2] - centre[:2], axis=1).max() == pytest.approx(cut_radius, abs=voxel + 2e-4)
 
 
 def test_the_support_plane_moves_into_the_object_frame():
