@@ -55,18 +55,6 @@ def plane_sdf(normal, offset: float) -> SdfFn:
     return below
 
 
-def above_plane(sdf_fn: SdfFn, normal, offset: float) -> SdfFn:
-    """The signed distance of the shape ``sdf_fn`` cut by the plane n.x + offset = 0, keeping
-    the side the unit ``normal`` points to: max(sdf, -(n.x + offset)). Its zero level set is the
-    exact intersection (the value is a bound of the distance, not the distance, near the cut)."""
-    half_space = plane_sdf(normal, offset)
-
-    def clipped(points: np.ndarray) -> np.ndarray:
-        return np.maximum(_as_numpy(sdf_fn(points)), half_space(points))
-
-    return clipped
-
-
 def extract_isosurface(sdf_fn: SdfFn, bounds_min, bounds_max, voxel_m: float,
                        chunk: int = 2**18, progress=None, smoothing_m: float = 0.0,
                        intersect: SdfFn | None = None) -> trimesh.Trimesh | None:

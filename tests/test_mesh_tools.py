@@ -11,7 +11,6 @@ from PIL import Image
 
 from stages.mesh_extraction import (
     average_radiance_colours,
-    above_plane,
     extract_isosurface,
     plane_sdf,
     remove_small_components,
@@ -146,8 +145,8 @@ def test_a_sphere_cut_by_a_tilted_plane_keeps_the_cap_above_it_closed():
     centre, h = np.array([0.005, 0.0, 0.0]), 0.012  # the plane passes h below the centre
     n = np.array([0.3, -0.2, 1.0]) / np.linalg.norm([0.3, -0.2, 1.0])
     offset = -float(n @ centre) + h  # n.x + offset = 0 at distance h below the centre, along -n
-    mesh = extract_isosurface(above_plane(sphere_sdf(centre, RADIUS), n, offset),
-                              [-0.06, -0.06, -0.06], [0.08, 0.06, 0.06], VOXEL)
+    mesh = extract_isosurface(sphere_sdf(centre, RADIUS), [-0.06, -0.06, -0.06], [0.08, 0.06, 0.06], VOXEL,
+                              intersect=plane_sdf(n, offset))
     height = mesh.vertices @ n + offset
     assert height.min() > -VOXEL and height.min() < VOXEL  # flat on the plane, nothing below
     assert mesh.is_watertight

@@ -295,13 +295,10 @@ def test_background_skips_zero_length_samples_and_renders_the_same():
     # the object's samples as rendered: its density enters both composites alike
     ray_i, _, s_k, _, samp_i, _ = out["object_samples"][0]
     sigmas[1][ray_i, samp_i] = s_k.detach()
-    ref = composite(t, norms, sigmas, None)
-    assert torch.allclose(out["depth"].detach(), ref["depth"], atol=1e-6)
-    assert torch.allclose(out["opacity"].detach(), ref["opacity"], atol=1e-6)
-    ref_rgb = (ref["weights"][None, ..., None] * (sigmas / sigmas.sum(0).clamp_min(1e-10))[..., None]
-               * colours).sum((0, 2))
-    assert torch.allclose(out["rgb"].detach(), ref_rgb, atol=1e-6)
-    (ref_rgb.sum() + ref["depth"].sum()).backward()
+    ref = composite(t, norms, sigmas, colours)
+    for key in ("rgb", "depth", "opacity"):
+        assert torch.allclose(out[key].detach(), ref[key].detach(), atol=1e-6), key
+    (ref["rgb"].sum() + ref["depth"].sum()).backward()
     for g, g_ref in zip(grads, (p.grad for p in bg.parameters())):
         assert torch.allclose(g, g_ref, atol=1e-6, rtol=1e-5)
 
