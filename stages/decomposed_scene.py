@@ -59,6 +59,21 @@ class DecomposedScene(nn.Module):
         T = self.T_init @ se3_exp(self.frame_twists())
         return T if frames is None else T[:, frames]
 
+    def object_frame_rays(self, origins: torch.Tensor, dirs: torch.Tensor, frames: torch.Tensor):
+        """World rays (R, 3) each of ``frames`` (R,) in every object's frame: (origins, dirs),
+        (K, R, 3) each."""
+        T = self.object_poses(frames)  # (K, R, 4, 4)
+        R_wo, p_wo = T[..., :3, :3], T[..., :3, 3]
+        o_obj = torch.einsum("krji,krj->kri", R_wo, origins[None] - p_wo)  # R^T (o - p)
+        d_obj = torch.einsum("krji,krj->kri", R_wo, dirs[None].expand_as(o_obj))
+        return o_obj, d_obj
+
+    def box_hits(self, origins: torch.Tensor, dirs: torch.Tensor, frames: torch.Tensor) -> torch.Tensor:
+        """(K, R) bool: which object boxes each world ray (R, 3) of ``frames`` (R,) meets."""
+        o_obj, d_obj = self.object_frame_rays(origins, dirs, frames)
+        return torch.stack([ray_box_intersection(o_obj[k], d_obj[k], obj.lo, obj.hi)[2]
+                            for k, obj in enumerate(self.objects)])
+
     @torch.no_grad()
     def update_occupancy(self, resolution: int = 48, band_m: float | None = None) -> None:
         """Cache, per object, a (resolution^3) grid over its box of where its SDF is within the
@@ -86,7 +101,8 @@ class DecomposedScene(nn.Module):
         obj = self.objects[k]
         r = occ.shape[0]
         idx = ((xo - obj.lo) / (obj.hi - obj.lo) * (r - 1)).round().long().clamp(0, r - 1)
-        return occ[idx[:, 0], idx[:, 1], idx[:, 2]]
+        # one flat index: a gather with three index tensors costs several times as much
+        return occ.view(-1)[(idx[:, 0] * r + idx[:, 1]) * r + idx[:, 2]]
 
     def render(self, origins: torch.Tensor, dirs: torch.Tensor, frames: torch.Tensor, counts,
                depth_hint: torch.Tensor | None = None, generator: torch.Generator | None = None,
@@ -115,10 +131,7 @@ class DecomposedScene(nn.Module):
                                       counts.near_depth, generator, jitter)
             sets.append(torch.where(valid[:, None], near, tf_b[:, None]).clamp(tn_b[:, None], tf_b[:, None]))
         active = list(self.objects) if with_objects else []
-        T = self.object_poses(frames)  # (K, R, 4, 4)
-        R_wo, p_wo = T[..., :3, :3], T[..., :3, 3]
-        o_obj = torch.einsum("krji,krj->kri", R_wo, origins[None] - p_wo)  # R^T (o - p)
-        d_obj = torch.einsum("krji,krj->kri", R_wo, dirs[None].expand_as(o_obj))
+        o_obj, d_obj = self.object_frame_rays(origins, dirs, frames)
         spans = []
         for k, obj in enumerate(active):
             tn, tf, hit = ray_box_intersection(o_obj[k], d_obj[k], obj.lo, obj.hi)
@@ -154,29 +167,33 @@ class DecomposedScene(nn.Module):
                 continue
             tn, tf, hit = spans[k]
             inside = hit[:, None] & (t >= tn[:, None]) & (t <= tf[:, None])
-            ray_i, samp_i = inside.nonzero(as_tuple=True)
-            if len(ray_i) == 0:
+            # the samples are addressed by their flat index ray * S + sample: gathers and
+            # scatters with one index tensor cost a fraction of those with two
+            flat = inside.view(-1).nonzero()[:, 0]
+            if len(flat) == 0:
                 object_samples.append(None)
                 continue
-            xo = o_obj[k][ray_i] + t[ray_i, samp_i, None] * d_obj[k][ray_i]
+            t_i = t.view(-1)[flat]
+            ray_i = torch.div(flat, S, rounding_mode="floor")
+            xo = o_obj[k][ray_i] + t_i[:, None] * d_obj[k][ray_i]
             if self.occupancy is not None:
                 state = self._occupancy_at(k, xo)
                 interior = state == 2
-                sigmas[k + 1][ray_i[interior], samp_i[interior]] = 1.0 / obj.beta()
-                band = state == 1
-                ray_i, samp_i, xo = ray_i[band], samp_i[band], xo[band]
-                if len(ray_i) == 0:
+                sigmas[k + 1].view(-1)[flat[interior]] = 1.0 / obj.beta()
+                band = (state == 1).nonzero()[:, 0]
+                flat, ray_i, t_i, xo = flat[band], ray_i[band], t_i[band], xo[band]
+                if len(flat) == 0:
                     object_samples.append(None)
                     continue
+            samp_i = flat - ray_i * S
             if with_colour:
-                vd = d_obj[k][ray_i] / d_obj[k][ray_i].norm(dim=-1, keepdim=True)
-                _, s_k, c_k = obj(xo, vd)
-                colours[k + 1][ray_i, samp_i] = c_k
+                d_k = d_obj[k][ray_i]
+                _, s_k, c_k = obj(xo, d_k / d_k.norm(dim=-1, keepdim=True))
+                colours[k + 1].view(-1, 3)[flat] = c_k
             else:
                 s_k = obj.density(xo)
-            sigmas[k + 1][ray_i, samp_i] = s_k
-            t_i = t[ray_i, samp_i]
-            t_next = torch.cat([t[:, 1:], t[:, -1:]], -1)[ray_i, samp_i]
+            sigmas[k + 1].view(-1)[flat] = s_k
+            t_next = torch.cat([t[:, 1:], t[:, -1:]], -1).view(-1)[flat]
             interval = (torch.minimum(t_next, tf[ray_i]) - t_i).clamp_min(0) * norms[ray_i]
             object_samples.append((ray_i, t_i, s_k, xo, samp_i, interval))
         out = composite(t, norms, sigmas, colours)

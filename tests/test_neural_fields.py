@@ -475,3 +475,51 @@ def test_an_object_whose_first_pose_covers_few_frames_is_centred_on_its_mean_twi
     old, _ = load_scene(tmp_path)
     held = old.object_poses()[:, :, 0, 3].flatten().tolist()
     assert held == pytest.approx([0.0, 0.02, 0.02, 0.03, 0.03, 0.0, 0.0, 0.0, 0.03, 0.03], abs=1e-6)
+
+
+def test_masks_rendered_only_where_the_occupancy_reaches_are_those_of_every_pixel():
+    """``render_object_masks`` renders only the pixels ``occupied_pixels`` marks: over two
+    objects (one pushed between the frames, one seen obliquely near the image's edge) the
+    labels equal rendering every pixel of the image, and far fewer pixels are rendered than
+    the boxes' rectangles hold."""
+    from stages import reconstruction as R
+
+    torch.manual_seed(0)
+    p = ObjectFieldParams()
+    objects = [ObjectSDF([-0.05] * 3, [0.05] * 3, p), ObjectSDF([-0.04] * 3, [0.04] * 3, p)]
+    bg = BackgroundField([-1.0] * 3, [1.0] * 3, BackgroundFieldParams())
+    T = torch.eye(4).repeat(2, 2, 1, 1)
+    T[1, :, 0, 3], T[1, :, 1, 3] = 0.09, -0.06
+    T[0, 1, 0, 3] = 0.02
+    T[0, 1, :3, :3] = torch.as_tensor(rotvec_to_matrix(np.array([0.0, 0.0, 0.6])), dtype=torch.float32)
+    scene = DecomposedScene(bg, objects, T)
+    w, h = 96, 72
+    K = np.array([[200.0, 0, w / 2], [0, 200.0, h / 2], [0, 0, 1]])
+    T_wc = np.eye(4)
+    T_wc[:3, :3] = np.diag([1.0, -1.0, -1.0])  # looking down the world's -z from 0.5 m
+    T_wc[:3, 3] = [0.02, -0.01, 0.5]
+    u, v = np.meshgrid(np.arange(w), np.arange(h))
+    d_cam = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones((h, w))], -1)
+    zeros = torch.zeros(2, h, w)
+    data = R.TrainingData([0, 1], torch.zeros(2, h, w, 3, dtype=torch.uint8), zeros, zeros.to(torch.uint8),
+                          zeros.bool(), zeros[0], zeros[0], torch.as_tensor(d_cam @ T_wc[:3, :3].T, dtype=torch.float32),
+                          torch.as_tensor(T_wc[:3, 3], dtype=torch.float32), K, T_wc)
+    counts = SampleCounts(background=0, near_depth=0, object=48)
+    with torch.no_grad():
+        for obj in objects:
+            obj.log_beta.fill_(math.log(0.0005))
+        scene.update_occupancy(resolution=16)  # cells of 2-3 pixels: the cubes' reach counts
+        for i in (0, 1):
+            culled = R.render_object_masks(scene, data, i, counts, torch.device("cpu"))
+            every = np.zeros((h, w), np.uint8)
+            vv, uu = np.nonzero(np.ones((h, w), bool))
+            R._label_pixels(scene, data, i, counts, torch.device("cpu"), vv, uu, every, None, 0.5)
+            assert np.array_equal(culled, every)
+            assert (culled == 1).sum() > 100 and (culled == 2).sum() > 100
+            Ti = scene.object_poses(torch.tensor([i]))[:, 0].double().numpy()
+            marked = sum(R.occupied_pixels(scene.occupancy[k].numpy(), o.lo.numpy().astype(float),
+                                           o.hi.numpy().astype(float), Ti[k], data).sum()
+                         for k, o in enumerate(objects))
+            rects = [R.projected_box_rect(Ti[k], o.lo.numpy(), o.hi.numpy(), data) for k, o in enumerate(objects)]
+            assert marked < 0.8 * sum((r[2] - r[0]) * (r[3] - r[1]) for r in rects)
+            assert marked >= (culled > 0).sum()
