@@ -83,6 +83,13 @@ def fuse_object(frames, K, width, height, T_world_cam, poses, p: BaselineTSDFPar
 
 
 def run(ctx) -> None:
+    from stages.registration import one_openmp_thread
+
+    with one_openmp_thread():  # byte-identical tracks from run to run
+        track_and_fuse(ctx)
+
+
+def track_and_fuse(ctx) -> None:
     import json
 
     import imageio.v3 as iio

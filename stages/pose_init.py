@@ -51,6 +51,13 @@ class PoseInitParams:
 
 
 def run(ctx) -> None:
+    from stages.registration import one_openmp_thread
+
+    with one_openmp_thread():  # byte-identical tracks from run to run
+        track_objects(ctx)
+
+
+def track_objects(ctx) -> None:
     import json
 
     import imageio.v3 as iio

@@ -3,6 +3,8 @@ and 3D correspondences from optical flow and depth (scene flow)."""
 
 from __future__ import annotations
 
+from contextlib import contextmanager
+
 import numpy as np
 
 from stages.camera import PinholeCamera
@@ -46,6 +48,19 @@ def ransac_rigid(src: np.ndarray, dst: np.ndarray, threshold: float, iterations:
     res = np.linalg.norm(src @ T[:3, :3].T + T[:3, 3] - dst, axis=1)
     inl = res < threshold
     return (kabsch(src[inl], dst[inl]) if inl.sum() >= 3 else T), inl
+
+
+@contextmanager
+def one_openmp_thread():
+    """Within the block, OpenMP libraries (open3d's) run one thread. open3d's ICP sums its
+    correspondences over threads in whatever order they finish, so two runs on the same
+    input gave poses differing by up to 1e-13 (in 921 of the default scene's poses), and
+    every stage downstream saw a changed input. With one thread they are byte-identical."""
+    import open3d  # noqa: F401  (loaded first: the limit reaches only libraries already loaded)
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1, user_api="openmp"):
+        yield
 
 
 def icp(source: np.ndarray, target: np.ndarray, init: np.ndarray, max_distance: float,

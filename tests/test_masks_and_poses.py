@@ -9,7 +9,7 @@ from stages.frames import select_frames
 from stages.geometry import make_transform, rotation_about_z
 from stages.masks import clean_mask, moving_mask, poke_windows
 from stages.metrics import accumulated_iou, relative_pose_errors
-from stages.registration import icp, kabsch, ransac_rigid
+from stages.registration import icp, kabsch, one_openmp_thread, ransac_rigid
 
 
 def test_frame_selection_keeps_moving_frames_and_says_why_others_go():
@@ -219,3 +219,23 @@ def test_a_mask_far_below_its_objects_median_area_is_dropped_as_a_sliver(tmp_pat
     last = iio.imread(tmp_path / "000004.png")
     assert (last == 2).sum() == 0 and (last == 1).sum() == 100
     assert (iio.imread(tmp_path / "000003.png") == 2).sum() == 400
+
+
+def test_icp_under_one_openmp_thread_repeats_to_the_bit():
+    """open3d's ICP sums over threads in whatever order they finish (on 2 cores, 6 runs of
+    this case gave 3 different transforms): under ``one_openmp_thread`` every run gives the
+    same bytes, and the thread limit is lifted afterwards."""
+    from threadpoolctl import threadpool_info
+
+    rng = np.random.default_rng(0)
+    src = rng.normal(size=(40000, 3)) * [0.05, 0.03, 0.02]
+    T = make_transform(rotation_about_z(0.05), [0.004, -0.002, 0.003])
+    tgt = src @ T[:3, :3].T + T[:3, 3] + rng.normal(size=src.shape) * 0.0005
+    before = {i["filepath"]: i["num_threads"] for i in threadpool_info() if i["user_api"] == "openmp"}
+    with one_openmp_thread():
+        assert all(i["num_threads"] == 1 for i in threadpool_info() if i["user_api"] == "openmp")
+        runs = [icp(src, tgt, np.eye(4), 0.01)[0] for _ in range(6)]
+    assert len({r.tobytes() for r in runs}) == 1
+    assert np.abs(runs[0] - T).max() < 1e-3
+    after = {i["filepath"]: i["num_threads"] for i in threadpool_info() if i["user_api"] == "openmp"}
+    assert all(after[k] == n for k, n in before.items() if k in after)
