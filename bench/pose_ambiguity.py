@@ -24,6 +24,7 @@ import json
 import sys
 from pathlib import Path
 
+import imageio.v3 as iio
 import numpy as np
 import torch
 
@@ -141,8 +142,6 @@ def main() -> None:
     rows = []
     segments = rest_segments(track, kept, p.min_frames)[1:]
     for seg in segments:
-        import imageio.v3 as iio
-
         t = seg[len(seg) // 2]
         depth = rec.frame(t).depth.astype(np.float64)
         robot = iio.imread(robot_dir / f"{t:06d}.png") > 0

@@ -711,7 +711,7 @@ def render_object_masks(scene, data: TrainingData, i: int, counts, device, arm_d
     object are 0 (the arm occludes it).
 
     Rendered are the pixels whose rays may meet an object: with the scene's occupancy grids
-    cached, those of ``occupied_pixels`` (about a fifth of the boxes' rectangles on the
+    cached, those of ``occupied_pixels`` (about a quarter of the boxes' rectangles on the
     default scene), else the rectangles of the projected boxes."""
     w, h = data.size
     T = scene.object_poses(torch.tensor([i], device=device))[:, 0].cpu().double().numpy()

@@ -224,14 +224,19 @@ def test_object_field_starts_as_a_sphere_and_objects_move_with_their_poses():
     assert float(depth[1]) == pytest.approx(0.8 - 0.025, abs=0.003)
 
 
+def _two_objects_and_background():
+    """Two sphere-initialised object SDFs (10 and 8 cm boxes) and a background field, seeded."""
+    torch.manual_seed(0)
+    p = ObjectFieldParams()
+    objects = [ObjectSDF([-0.05] * 3, [0.05] * 3, p), ObjectSDF([-0.04] * 3, [0.04] * 3, p)]
+    return objects, BackgroundField([-1.0] * 3, [1.0] * 3, BackgroundFieldParams())
+
+
 @pytest.mark.parametrize("occupancy", [False, True])
 def test_rendering_without_colour_gives_the_same_opacities_and_depth(occupancy):
     """The masks' render path (no radiance evaluated) against the full one: two objects, one
     pushed, and the background, rays crossing both, with and without occupancy skipping."""
-    torch.manual_seed(0)
-    p = ObjectFieldParams()
-    objects = [ObjectSDF([-0.05] * 3, [0.05] * 3, p), ObjectSDF([-0.04] * 3, [0.04] * 3, p)]
-    bg = BackgroundField([-1.0] * 3, [1.0] * 3, BackgroundFieldParams())
+    objects, bg = _two_objects_and_background()
     T = torch.eye(4).repeat(2, 2, 1, 1)
     T[1, :, 0, 3], T[1, :, 1, 3] = 0.2, -0.06
     T[0, 1, 1, 3] = 0.03
@@ -484,10 +489,7 @@ def test_masks_rendered_only_where_the_occupancy_reaches_are_those_of_every_pixe
     the boxes' rectangles hold."""
     from stages import reconstruction as R
 
-    torch.manual_seed(0)
-    p = ObjectFieldParams()
-    objects = [ObjectSDF([-0.05] * 3, [0.05] * 3, p), ObjectSDF([-0.04] * 3, [0.04] * 3, p)]
-    bg = BackgroundField([-1.0] * 3, [1.0] * 3, BackgroundFieldParams())
+    objects, bg = _two_objects_and_background()
     T = torch.eye(4).repeat(2, 2, 1, 1)
     T[1, :, 0, 3], T[1, :, 1, 3] = 0.09, -0.06
     T[0, 1, 0, 3] = 0.02
