@@ -56,14 +56,21 @@ class PinholeCamera:
 
     # -- OpenGL / pybullet ----------------------------------------------------------
     def gl_projection(self, near: float, far: float) -> list[float]:
-        """Column-major OpenGL projection matrix reproducing ``K`` exactly."""
+        """Column-major OpenGL projection matrix with which pybullet's TinyRenderer
+        (``ER_TINY_RENDERER``) shows each point at the pixel where ``K`` projects it.
+
+        TinyRenderer samples pixel ``i`` at window coordinate ``i``, not at ``i + 0.5`` as
+        OpenGL does, and counts rows from the top as ``h - 1 - j``. So the optical axis must hit
+        window x = cx and y = h - 1 - cy. (Placing it at OpenGL's pixel centres instead shifted
+        every rendered image by half a pixel, +0.5 in u and -0.5 in v, against ``K``.)
+        """
         fx, fy, cx, cy = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2]
         w, h = self.width, self.height
         P = np.zeros((4, 4))
         P[0, 0] = 2 * fx / w
         P[1, 1] = 2 * fy / h
-        P[0, 2] = 1 - 2 * (cx + 0.5) / w
-        P[1, 2] = 2 * (cy + 0.5) / h - 1
+        P[0, 2] = 1 - 2 * cx / w
+        P[1, 2] = 2 * (cy + 1) / h - 1
         P[2, 2] = -(far + near) / (far - near)
         P[2, 3] = -2 * far * near / (far - near)
         P[3, 2] = -1
