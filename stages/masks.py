@@ -13,6 +13,11 @@ flow at the arm's edge on another object cannot become the poked object's first 
 The pixels of every other object's last mask (its proposal before its first) are left out of
 the poked object's flow and of its depth completion: objects resting against each other form
 one above-table region, which the completion would otherwise hand whole to the poked one.
+Objects that move while another one is poked (one leaning on the poked object, or one left
+balanced on an edge that tips when the table is disturbed) are followed too: moving pixels,
+away from the poked object's mask, that cover at least ``bystander_min_share`` of another
+object's last mask become that object's mask (``track_bystanders``). Proposals the poke
+events mark pruned (immovable) are never bystanders.
 Last, a frame's mask far smaller than its object's usual mask (``min_mask_share`` of the
 median) is dropped: such a sliver is the strip the pusher uncovers as it lifts away.
 Label PNGs: 0 = none, k + 1 = proposal k.
@@ -61,6 +66,12 @@ class MaskParams:
     # scene's duck got 73-121 px masks, against its median 2335, in four frames after its last
     # push, and pose_init chained a 14 deg step from them)
     min_mask_share: float = 0.25
+    # an object that moves while another is poked gets a mask from the moving pixels on its last
+    # mask, when they cover at least this share of it, away from the poked object's mask by
+    # ``bystander_owner_band_px`` (flow bleeds a few pixels past a moving edge)
+    track_bystanders: bool = True
+    bystander_min_share: float = 0.2
+    bystander_owner_band_px: int = 8
 
 
 def poke_windows(events: list[dict]) -> list[tuple[int, int, int]]:
@@ -152,6 +163,32 @@ def object_components(moving, last, min_component_px: int, max_jump_px: int):
     return keep
 
 
+def bystander_components(moving, last, min_component_px: int, min_share: float):
+    """The part of a frame's moving pixels ``moving`` (H, W) bool that belongs to an object
+    not being poked, whose mask in an earlier frame was ``last`` (H, W) bool: the connected
+    components of at least ``min_component_px`` pixels that overlap ``last``, provided the
+    moving pixels cover at least ``min_share`` of ``last`` (a thin band of flow bled from a
+    neighbour is not motion). Returns (H, W) bool, all False when the object is still."""
+    import cv2
+    import numpy as np
+
+    keep = np.zeros(moving.shape, dtype=bool)
+    area = int(last.sum())
+    covered = int((moving & last).sum())
+    if area == 0 or covered < max(min_component_px, min_share * area):
+        return keep
+    count, comp, stats, _ = cv2.connectedComponentsWithStats(moving.astype(np.uint8), connectivity=8)
+    for c in np.unique(comp[moving & last]):
+        if c > 0 and stats[c, cv2.CC_STAT_AREA] >= min_component_px:
+            keep |= comp == c
+    return keep
+
+
+def pruned_proposals(events: list[dict]) -> set[int]:
+    """Proposals the poke events mark pruned: poked and found immovable."""
+    return {e["proposal"] for e in events if e.get("phase") == "pruned"}
+
+
 def proposal_pixels(points_world, camera, T_world_cam, close_px: int):
     """(H, W) bool: the pixels of world points (N, 3) seen by ``camera`` (a PinholeCamera at
     ``T_world_cam``), closed by ``close_px`` so the projected points form a region."""
@@ -202,7 +239,9 @@ def run(ctx) -> None:
     p: MaskParams = ctx.params.masks
     rec = Recording(ctx.inputs["recording"])
     stamps = rec.stamps_ns()
-    windows = poke_windows(rec.poke_events())
+    events = rec.poke_events()
+    windows = poke_windows(events)
+    immovable = pruned_proposals(events)
     kept = json.loads(Path(ctx.inputs["frames"]).read_text())["kept"]
     flow_dir, robot_dir, arm_depth_dir = ctx.inputs["flow"], ctx.inputs["robot_masks"], ctx.inputs["robot_depth"]
     from stages.robot_masks import load_arm_depth
@@ -223,6 +262,7 @@ def run(ctx) -> None:
         for d in json.loads((Path(ctx.inputs["proposals"]) / "proposals.json").read_text()):
             previous[d["id"]] = proposal_pixels(points[f"proposal_{d['id']}"], cam, rec.T_world_cam, p.close_px)
     counts: dict[int, int] = {}
+    bystander_frames: dict[int, int] = {}
     for t in ctx.progress(kept, desc="masks", unit="frame"):
         owner = next((pid for pid, a, b in windows if a <= stamps[t] <= b), None)
         labels = np.zeros((rec.image_size[1], rec.image_size[0]), dtype=np.uint8)
@@ -241,7 +281,8 @@ def run(ctx) -> None:
                 for pid, last in previous.items():
                     if pid != owner:
                         free &= ~last
-            m = clean_mask(moving_mask(f_out, f_in, p.flow_threshold_px) & ~arm & free, p.close_px) & ~arm & free
+            moving = moving_mask(f_out, f_in, p.flow_threshold_px)
+            m = clean_mask(moving & ~arm & free, p.close_px) & ~arm & free
             if p.complete_with_depth:
                 arm_like = arm
                 if p.robot_depth_tol_m > 0:
@@ -253,6 +294,31 @@ def run(ctx) -> None:
                 labels[keep] = owner + 1
                 previous[owner] = keep
                 counts[owner] = counts.get(owner, 0) + 1
+            if p.track_bystanders:
+                b = 2 * p.bystander_owner_band_px + 1
+                near_owner = cv2.dilate(keep.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (b, b))) > 0
+                raw = moving & ~arm & above & ~near_owner
+                candidates = [pid for pid, last in previous.items()
+                              if pid != owner and pid not in immovable and (raw & last).sum() >= p.min_component_px]
+                # closing and hole filling only where some other object shows motion at all
+                stirred = clean_mask(raw, p.close_px) & ~arm & above & ~near_owner if candidates else raw
+                for pid in candidates:
+                    last = previous[pid]
+                    own = above & ~near_owner
+                    for other, other_last in previous.items():
+                        if other not in (pid, owner):
+                            own &= ~other_last
+                    moved = bystander_components(stirred & own, last, p.min_component_px, p.bystander_min_share)
+                    if not moved.any():
+                        continue
+                    if p.complete_with_depth:
+                        moved = complete_with_regions(moved, own & ~arm_like, p.completion_overlap)
+                    moved &= labels == 0
+                    if moved.sum() >= p.min_component_px:
+                        labels[moved] = pid + 1
+                        previous[pid] = moved
+                        counts[pid] = counts.get(pid, 0) + 1
+                        bystander_frames[pid] = bystander_frames.get(pid, 0) + 1
         iio.imwrite(out / f"{t:06d}.png", labels)
     slivers = drop_small_masks(out, kept, p.min_mask_share)
     for pid, frames in slivers.items():
@@ -262,6 +328,10 @@ def run(ctx) -> None:
     ctx.metrics["frames"] = len(kept)
     ctx.metrics["frames_with_mask"] = {str(k): v for k, v in sorted(counts.items()) if v}
     ctx.metrics["sliver_masks_dropped"] = {str(k): v for k, v in sorted(slivers.items())}
+    # frames in which an object moved while another one was poked
+    ctx.metrics["bystander_frames"] = {str(k): v for k, v in sorted(bystander_frames.items())}
+    for pid, nf in sorted(bystander_frames.items()):
+        ctx.log.info("proposal %s moved in %d frames while another proposal was poked", pid, nf)
 
 
 def drop_small_masks(folder, frames: list[int], min_share: float) -> dict[int, list[int]]:

@@ -239,3 +239,39 @@ def test_icp_under_one_openmp_thread_repeats_to_the_bit():
     assert np.abs(runs[0] - T).max() < 1e-3
     after = {i["filepath"]: i["num_threads"] for i in threadpool_info() if i["user_api"] == "openmp"}
     assert all(after[k] == n for k, n in before.items() if k in after)
+
+
+def test_an_object_moving_while_another_is_poked_gets_its_own_mask():
+    from stages.masks import bystander_components
+
+    last = np.zeros((100, 160), bool)
+    last[30:60, 100:130] = True  # the resting object's mask when it last moved (900 px)
+    # it tips over: flow covers its upper half and the strip it swings into
+    tipping = np.zeros_like(last)
+    tipping[25:45, 98:132] = True
+    moved = bystander_components(tipping, last, min_component_px=20, min_share=0.2)
+    assert moved[26, 99] and moved[40, 115] and moved.sum() == tipping.sum()
+    # flow elsewhere in the image (the poked object) is not part of it
+    with_poked = tipping.copy()
+    with_poked[60:90, 10:50] = True
+    assert not bystander_components(with_poked, last, 20, 0.2)[:, :60].any()
+    # a band of flow bled from a neighbour along one edge (2 px of 30) is not motion
+    band = np.zeros_like(last)
+    band[30:60, 98:102] = True
+    assert (band & last).sum() / last.sum() < 0.2
+    assert not bystander_components(band, last, 20, 0.2).any()
+    # nor are specks under min_component_px, however much of a small mask they cover
+    small = np.zeros_like(last)
+    small[10:13, 10:13] = True
+    assert not bystander_components(small, small, 20, 0.2).any()
+    # an object with no mask yet cannot be a bystander
+    assert not bystander_components(tipping, np.zeros_like(last), 20, 0.2).any()
+
+
+def test_pruned_proposals_are_read_from_the_poke_events():
+    from stages.masks import pruned_proposals
+
+    events = [{"proposal": 0, "phase": "start"}, {"proposal": 0, "phase": "end"},
+              {"proposal": 1, "phase": "start"}, {"proposal": 1, "phase": "end"}, {"proposal": 1, "phase": "pruned"},
+              {"proposal": 2, "phase": "skipped"}]
+    assert pruned_proposals(events) == {1}
