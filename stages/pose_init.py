@@ -47,7 +47,29 @@ class PoseInitParams:
     # noisy where the pusher covers a small object, the pushed object's motion is smooth
     motion_smoothing_frames: int = 2
     motion_smoothing_order: int = 2  # the fit's degree: 2 follows a push's acceleration
+    # an object moving while another is poked (masks.track_bystanders: it tips or is pushed
+    # along) has no flow worth chaining when it rocks: each such frame is registered by ICP of
+    # its model against the frame's masked depth, from this radius down to a quarter of it
+    # (0 = off, the flow chain alone)
+    bystander_icp_m: float = 0.02
     rest_registration: RestRegistrationParams = field(default_factory=RestRegistrationParams)
+
+
+def register_to_depth(model_w, target_w, radius_m: float, point_to_plane: bool = True):
+    """World-frame correction C (4, 4) taking an object's model points ``model_w`` (N, 3, world)
+    onto its measured points ``target_w`` (M, 3, world), by ICP at ``radius_m``, then half and a
+    quarter of it (a coarse start reaches an object that has turned by ~10 deg since the model
+    was placed), and the final fitness."""
+    import numpy as np
+
+    from stages.registration import icp
+
+    C, fitness = np.eye(4), 0.0
+    if len(model_w) < 3 or len(target_w) < 3:
+        return C, fitness
+    for r in (radius_m, radius_m / 2, radius_m / 4):
+        C, fitness, _ = icp(model_w, target_w, C, r, point_to_plane=point_to_plane)
+    return C, float(fitness)
 
 
 def run(ctx) -> None:
@@ -66,7 +88,7 @@ def track_objects(ctx) -> None:
     from stages.camera import PinholeCamera
     from stages.flow import load_flow
     from stages.geometry import make_transform, rotation_angle, transform_points
-    from stages.masks import touches_image_border
+    from stages.masks import poke_windows, touches_image_border
     from stages.recording import Recording
     from stages.registration import icp, ransac_rigid, scene_flow_correspondences, visible_in_depth, voxel_merge
     from stages.rest_registration import register_rest_segments
@@ -107,6 +129,12 @@ def track_objects(ctx) -> None:
         """World points of frame t off the table and off the robot, (M, 3)."""
         return above_table(transform_points(T_wc, cam.backproject(depth_of(t), ~robot_mask(t))[0]))
 
+    stamps = rec.stamps_ns()
+    windows = poke_windows(rec.poke_events())
+
+    def poked_at(t):
+        return next((pid for pid, a, b in windows if a <= stamps[t] <= b), None)
+
     tracks, stats = {}, {}
     for obj in objects:
         first = next(t for t in kept if (label_of[t] == obj + 1).any())
@@ -117,8 +145,15 @@ def track_objects(ctx) -> None:
         poses = {t: None for t in range(n)}
         for t in range(first):
             poses[t] = T.copy()
-        steps = rejected = 0
+        steps = rejected = registered = 0
         for t in ctx.progress(range(first, n), desc=f"object {obj}", unit="frame"):
+            if p.bystander_icp_m > 0 and t > first and t in label_of and (label_of[t] == obj + 1).any() \
+                    and poked_at(t) not in (None, obj):
+                here = transform_points(T_wc, cam.backproject(depth_of(t), label_of[t] == obj + 1)[0])
+                C, fitness = register_to_depth(transform_points(T, model), here, p.bystander_icp_m, p.icp_point_to_plane)
+                if fitness > 0.3:
+                    T = C @ T
+                    registered += 1
             poses[t] = T.copy()
             if t + 1 >= n or t not in label_of or not (label_of[t] == obj + 1).any():
                 continue
@@ -157,7 +192,8 @@ def track_objects(ctx) -> None:
             if target_mask is not None and (target_mask == obj + 1).sum() > 50:
                 model = voxel_merge(model, transform_points(np.linalg.inv(T), tgt_w), p.model_voxel_m)
         tracks[obj] = np.array([poses[t] for t in range(n)])
-        stats[str(obj)] = {"first_frame": first, "steps": steps, "rejected_steps": rejected}
+        stats[str(obj)] = {"first_frame": first, "steps": steps, "rejected_steps": rejected,
+                           "bystander_frames_registered": registered}
         if p.rest_registration.enabled:
             # the object's points at its first pose: its proposal's points, clustered before the
             # first poke (the first masked frame may already show it moved: a tip on contact)

@@ -275,3 +275,28 @@ def test_pruned_proposals_are_read_from_the_poke_events():
               {"proposal": 1, "phase": "start"}, {"proposal": 1, "phase": "end"}, {"proposal": 1, "phase": "pruned"},
               {"proposal": 2, "phase": "skipped"}]
     assert pruned_proposals(events) == {1}
+
+
+def test_a_tipped_object_is_registered_to_its_depth_from_a_coarse_radius_down():
+    import trimesh
+
+    from stages.pose_init import register_to_depth
+
+    # a teddy-sized, uneven shape (two boxes) that has tipped 10 deg about a bottom edge since
+    # its model was placed: the points at its tips moved about 1.5 cm
+    parts = [trimesh.creation.box(extents=[0.06, 0.05, 0.08]),
+             trimesh.creation.box(extents=[0.04, 0.04, 0.04], transform=make_transform(None, [0.0, 0.0, 0.06]))]
+    model = trimesh.sample.sample_surface(trimesh.util.concatenate(parts), 4000, seed=1)[0]
+    pivot = np.array([0.03, 0.0, -0.04])
+    R = make_transform(np.array([[np.cos(0.175), 0, np.sin(0.175)], [0, 1, 0], [-np.sin(0.175), 0, np.cos(0.175)]]), None)[:3, :3]
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, pivot - R @ pivot
+    seen = model[model[:, 0] > -0.01]  # the camera sees one side
+    target = seen @ T[:3, :3].T + T[:3, 3]
+    C, fitness = register_to_depth(model, target, 0.02)
+    err = np.degrees(np.arccos(np.clip((np.trace(C[:3, :3].T @ T[:3, :3]) - 1) / 2, -1, 1)))
+    assert fitness > 0.6 and err < 1.0, (fitness, err)  # fitness: the model share the camera sees
+    assert np.linalg.norm(C[:3, 3] - T[:3, 3]) < 0.001
+    # nothing to register against: no correction
+    C0, f0 = register_to_depth(model, np.zeros((0, 3)), 0.02)
+    assert f0 == 0.0 and np.array_equal(C0, np.eye(4))
