@@ -85,6 +85,11 @@ def poke_windows(events: list[dict]) -> list[tuple[int, int, int]]:
     return out
 
 
+def poked_proposal(windows: list[tuple[int, int, int]], stamp_ns: int) -> int | None:
+    """The proposal being poked at ``stamp_ns`` (one of ``poke_windows``), None between pokes."""
+    return next((pid for pid, a, b in windows if a <= stamp_ns <= b), None)
+
+
 def moving_mask(flow_out, flow_in, threshold: float):
     """(H, W) bool: pixels of a frame moving towards the next frame (``flow_out``) or reached
     by moving pixels of the previous frame (``flow_in``, splatted forward)."""
@@ -264,7 +269,7 @@ def run(ctx) -> None:
     counts: dict[int, int] = {}
     bystander_frames: dict[int, int] = {}
     for t in ctx.progress(kept, desc="masks", unit="frame"):
-        owner = next((pid for pid, a, b in windows if a <= stamps[t] <= b), None)
+        owner = poked_proposal(windows, stamps[t])
         labels = np.zeros((rec.image_size[1], rec.image_size[0]), dtype=np.uint8)
         if owner is not None:
             f_out = load_flow(flow_dir, t) if t + 1 < n else None
@@ -300,8 +305,8 @@ def run(ctx) -> None:
                 raw = moving & ~arm & above & ~near_owner
                 candidates = [pid for pid, last in previous.items()
                               if pid != owner and pid not in immovable and (raw & last).sum() >= p.min_component_px]
-                # closing and hole filling only where some other object shows motion at all
-                stirred = clean_mask(raw, p.close_px) & ~arm & above & ~near_owner if candidates else raw
+                if candidates:  # closing and hole filling only where another object shows motion at all
+                    stirred = clean_mask(raw, p.close_px) & ~arm & above & ~near_owner
                 for pid in candidates:
                     last = previous[pid]
                     own = above & ~near_owner

@@ -88,7 +88,7 @@ def track_objects(ctx) -> None:
     from stages.camera import PinholeCamera
     from stages.flow import load_flow
     from stages.geometry import make_transform, rotation_angle, transform_points
-    from stages.masks import poke_windows, touches_image_border
+    from stages.masks import poke_windows, poked_proposal, touches_image_border
     from stages.recording import Recording
     from stages.registration import icp, ransac_rigid, scene_flow_correspondences, visible_in_depth, voxel_merge
     from stages.rest_registration import register_rest_segments
@@ -131,10 +131,6 @@ def track_objects(ctx) -> None:
 
     stamps = rec.stamps_ns()
     windows = poke_windows(rec.poke_events())
-
-    def poked_at(t):
-        return next((pid for pid, a, b in windows if a <= stamps[t] <= b), None)
-
     tracks, stats = {}, {}
     for obj in objects:
         first = next(t for t in kept if (label_of[t] == obj + 1).any())
@@ -148,7 +144,7 @@ def track_objects(ctx) -> None:
         steps = rejected = registered = 0
         for t in ctx.progress(range(first, n), desc=f"object {obj}", unit="frame"):
             if p.bystander_icp_m > 0 and t > first and t in label_of and (label_of[t] == obj + 1).any() \
-                    and poked_at(t) not in (None, obj):
+                    and poked_proposal(windows, stamps[t]) not in (None, obj):
                 here = transform_points(T_wc, cam.backproject(depth_of(t), label_of[t] == obj + 1)[0])
                 C, fitness = register_to_depth(transform_points(T, model), here, p.bystander_icp_m, p.icp_point_to_plane)
                 if fitness > 0.3:

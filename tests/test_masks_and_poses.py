@@ -26,6 +26,10 @@ def test_poke_windows_pair_start_and_end_events():
         {"phase": "start", "proposal": 0, "stamp_ns": 30}, {"phase": "end", "proposal": 0, "stamp_ns": 45},
     ]
     assert poke_windows(events) == [(2, 10, 20), (0, 30, 45)]
+    from stages.masks import poked_proposal
+
+    windows = poke_windows(events)
+    assert [poked_proposal(windows, t) for t in (5, 10, 20, 25, 31, 45, 50)] == [None, 2, 2, None, 0, 0, None]
 
 
 def test_moving_mask_splits_two_moving_blobs():
