@@ -32,6 +32,12 @@ class ObjectSpec:
     texture_seed: int = 0
     mass_kg: float = 0.15
     friction: float = 0.5
+    # torque arms (m) of the contact's rolling and spinning friction, pybullet's. At 1e-4 m
+    # rolling friction the default scene's round-bottomed duck never stopped rocking: at rest,
+    # untouched, it turned 0.48 deg and slid 0.16 mm in 36 s, and 1.0 deg over the 360 frames
+    # before its first push (the box, 0.24 deg). At 2e-3 m: 0.003 deg (1e-3 m still 0.47 deg)
+    rolling_friction: float = 0.002
+    spinning_friction: float = 0.001
     fixed: bool = False  # fixed to the table: poking must prune it
 
 
@@ -170,8 +176,8 @@ def _object_urdf(spec: ObjectSpec, inertia: np.ndarray) -> str:
   <link name="base">
     <contact>
       <lateral_friction value="{spec.friction}"/>
-      <rolling_friction value="0.0001"/>
-      <spinning_friction value="0.001"/>
+      <rolling_friction value="{spec.rolling_friction}"/>
+      <spinning_friction value="{spec.spinning_friction}"/>
     </contact>
     <inertial>
       <origin xyz="0 0 0" rpy="0 0 0"/>
