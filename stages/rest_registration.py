@@ -123,6 +123,21 @@ def upright_pose(T: np.ndarray, T_ref: np.ndarray, up: np.ndarray, centroid: np.
     return out, float(tilt)
 
 
+def guarded_icp(source: np.ndarray, target: np.ndarray, init: np.ndarray, radius_m: float, normal_radius_m: float,
+                max_turn_deg: float) -> tuple[np.ndarray, float]:
+    """Point-to-plane ICP of ``source`` (N, 3) onto ``target`` (M, 3) from ``init`` (4, 4),
+    redone point-to-point where it diverged: ended with no inliers, or turned more than
+    ``max_turn_deg`` from ``init``. Point-to-plane's linearised step can overshoot on a
+    partial view whose normals constrain a turn poorly (the default scene's cat after its last
+    push, seen from its far side: 37 deg, then 81 deg and no inliers, where point-to-point
+    turned 8 deg). Returns (T, fitness at ``radius_m``)."""
+    T, fitness, _ = icp(source, target, init, radius_m, point_to_plane=True, normal_radius=normal_radius_m)
+    turn = np.degrees(rotation_angle(T[:3, :3] @ np.asarray(init)[:3, :3].T))
+    if fitness <= 0.0 or turn > max_turn_deg:
+        T, fitness, _ = icp(source, target, init, radius_m, point_to_plane=False)
+    return T, fitness
+
+
 def register_rest_segments(track: np.ndarray, kept: list[int], model_object: np.ndarray,
                            scene_points: Callable[[int], np.ndarray], p: RestRegistrationParams,
                            up: np.ndarray | None = None) -> RestRegistration:
@@ -157,7 +172,7 @@ def register_rest_segments(track: np.ndarray, kept: list[int], model_object: np.
             target, C, fitness = points[near], np.eye(4), 0.0
             if len(target) >= p.min_points:
                 for radius in (p.crop_m, p.crop_m / 2, p.crop_m / 4):
-                    C, fitness, _ = icp(model_w, target, C, radius, point_to_plane=True, normal_radius=p.normal_radius_m)
+                    C, fitness = guarded_icp(model_w, target, C, radius, p.normal_radius_m, p.max_rotation_deg)
             if best is None or (fitness, len(target)) > best[:2]:
                 best = (fitness, len(target), t, target, C)
         res_fitness, _, t, target, C = best

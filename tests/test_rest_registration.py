@@ -1,6 +1,8 @@
-"""Re-registration of resting objects (stages/rest_registration.py) on synthetic point clouds."""
+"""Re-registration of resting objects (stages/rest_registration.py) on synthetic point clouds and one recorded case (tests/data)."""
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -175,3 +177,23 @@ def test_the_frame_kept_is_the_one_icp_fits_best_not_the_one_with_most_points(sc
     middle = register_rest_segments(track, list(range(40)), model, crowded,
                                     RestRegistrationParams(min_points=500, candidate_frames=1)).segments[0]
     assert middle.frame == 30 and middle.fitness < seg.fitness
+
+
+def test_a_diverging_point_to_plane_step_is_redone_point_to_point():
+    # recorded: the default scene's cat at its last rest, turned ~157 deg since its first
+    # view, so the model (mostly its first side) meets the target (mostly its far side).
+    # source = the model at the predicted pose, target = the frame's points near it (world, m);
+    # C_true = the correction that puts the model at its true pose (from the simulator)
+    from stages.geometry import rotation_angle
+    from stages.registration import icp
+    from stages.rest_registration import guarded_icp
+
+    data = np.load(Path(__file__).parent / "data" / "cat_far_side.npz")
+    source, target, C_true = data["source"].astype(float), data["target"].astype(float), data["C_true"]
+    off = lambda C: np.degrees(rotation_angle(C[:3, :3] @ C_true[:3, :3].T))  # noqa: E731
+    C_plane, C_guarded = np.eye(4), np.eye(4)
+    for radius in (0.015, 0.0075, 0.00375):  # RestRegistrationParams' crop_m, /2, /4
+        C_plane, fitness_plane, _ = icp(source, target, C_plane, radius, point_to_plane=True, normal_radius=0.01)
+        C_guarded, fitness = guarded_icp(source, target, C_guarded, radius, 0.01, 15.0)
+    assert fitness_plane == 0.0 and off(C_plane) > 30  # point-to-plane alone runs off
+    assert off(C_guarded) < 2.0 and fitness > 0.5, (off(C_guarded), fitness)
