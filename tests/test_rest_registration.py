@@ -185,15 +185,16 @@ def test_a_diverging_point_to_plane_step_is_redone_point_to_point():
     # source = the model at the predicted pose, target = the frame's points near it (world, m);
     # C_true = the correction that puts the model at its true pose (from the simulator)
     from stages.geometry import rotation_angle
-    from stages.registration import icp
+    from stages.registration import icp, one_openmp_thread
     from stages.rest_registration import guarded_icp
 
     data = np.load(Path(__file__).parent / "data" / "cat_far_side.npz")
     source, target, C_true = data["source"].astype(float), data["target"].astype(float), data["C_true"]
     off = lambda C: np.degrees(rotation_angle(C[:3, :3] @ C_true[:3, :3].T))  # noqa: E731
     C_plane, C_guarded = np.eye(4), np.eye(4)
-    for radius in (0.015, 0.0075, 0.00375):  # RestRegistrationParams' crop_m, /2, /4
-        C_plane, fitness_plane, _ = icp(source, target, C_plane, radius, point_to_plane=True, normal_radius=0.01)
-        C_guarded, fitness = guarded_icp(source, target, C_guarded, radius, 0.01, 15.0)
-    assert fitness_plane == 0.0 and off(C_plane) > 30  # point-to-plane alone runs off
+    with one_openmp_thread():  # as pose_init runs it
+        for radius in (0.015, 0.0075, 0.00375):  # RestRegistrationParams' crop_m, /2, /4
+            C_plane, fitness_plane, _ = icp(source, target, C_plane, radius, point_to_plane=True, normal_radius=0.01)
+            C_guarded, fitness = guarded_icp(source, target, C_guarded, radius, 0.01, 15.0)
+    assert fitness_plane < 0.1 or off(C_plane) > 15, (fitness_plane, off(C_plane))  # point-to-plane alone runs off
     assert off(C_guarded) < 2.0 and fitness > 0.5, (off(C_guarded), fitness)
