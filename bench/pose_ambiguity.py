@@ -10,8 +10,9 @@ re-registers):
   and once from the true pose; the rotation (deg) and translation (cm) errors of each start
   and end (errors as `evaluate` defines them: relative to the first frame);
 - reconstruction: the trained scene's mean colour and depth L1 over the pixels of the
-  object's projected box outside the robot's mask, in every second kept frame of the segment, with the object's pose
-  moved from the refined one (alpha 0) along the geodesic to the true one (alpha 1).
+  object's projected box outside the robot's mask, in up to --frames-per-segment kept frames
+  spread evenly over the segment, with the object's pose moved from the refined one (alpha 0)
+  along the geodesic to the true one (alpha 1).
 An objective whose minimum is not at the truth (ICP leaving the true pose, the scene's loss
 rising towards it) cannot be fixed by optimising harder. Writes
 `bench/out/pose_ambiguity.md` and `.json`.
@@ -103,10 +104,20 @@ def scene_loss(scene, data, k: int, frames: list[int], T_target: dict[int, np.nd
     return colour / max(n, 1), depth / max(nd, 1) * 1000
 
 
+def evenly_spaced(items: list, n: int) -> list:
+    """Up to ``n`` of ``items`` spread evenly over them, first and last included."""
+    if n <= 0 or len(items) <= n:
+        return list(items)
+    return [items[int(round(i))] for i in np.linspace(0, len(items) - 1, n)]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--object", type=int, default=2, help="discovered object id (its pose_init track)")
     ap.add_argument("--name", default="duck", help="its ground-truth object's name")
+    ap.add_argument("--frames-per-segment", type=int, default=8,
+                    help="kept frames of each rest segment the scene's loss is rendered in (spread evenly; "
+                         "the box's last rest spans 260 kept frames, which took 20 min at every second one)")
     ap.add_argument("--store", default="artifacts")
     ap.add_argument("--out", default=str(REPO / "bench" / "out" / "pose_ambiguity"))
     args, extra = ap.parse_known_args()
@@ -151,7 +162,7 @@ def main() -> None:
         row = {"segment": [seg[0], seg[-1]], "frame": t}
         for start, T0 in (("init", track[t]), ("truth", truth)):
             row[f"icp_from_{start}"] = {"start": pose_error(T0, truth), "end": pose_error(icp_from(model, pts, T0, p), truth)}
-        idx = [scene_kept.index(s) for s in seg if s in scene_kept][::2]
+        idx = evenly_spaced([scene_kept.index(s) for s in seg if s in scene_kept], args.frames_per_segment)
         row["ours"] = pose_error(T_ours[scene_kept.index(t)], G[t] @ anchor_ours)
         data = R.load_training_data(rec, [scene_kept[i] for i in idx], folder("masks") / "masks", robot_dir, lambda x, **kw: x)
         target = {i: G[scene_kept[i]] @ anchor_ours for i in idx}
