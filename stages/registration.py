@@ -86,6 +86,27 @@ def icp(source: np.ndarray, target: np.ndarray, init: np.ndarray, max_distance: 
     return np.asarray(result.transformation), float(result.fitness), float(result.inlier_rmse)
 
 
+def translation_constraint(source: np.ndarray, target: np.ndarray, max_distance: float,
+                           normal_radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """How well point-to-plane ICP's fit of ``source`` (N, 3) onto ``target`` (M, 3) (both
+    metres, already aligned) pins the translation: the eigenvalues (3,), ascending, and
+    eigenvectors (3, 3), columns, of the mean n n^T over the source points with a target point
+    within ``max_distance``, n that point's normal (fitted within ``normal_radius``). A
+    direction no normal has a component along (a slide along a flat face) has eigenvalue 0;
+    the three sum to 1. No correspondence: zeros and the identity."""
+    import open3d as o3d
+    from scipy.spatial import cKDTree
+
+    tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(target, float)))
+    tgt.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=normal_radius, max_nn=30))
+    normals = np.asarray(tgt.normals)
+    dist, idx = cKDTree(np.asarray(target, float)).query(np.asarray(source, float), distance_upper_bound=max_distance)
+    n = normals[idx[dist < max_distance]]
+    if len(n) == 0:
+        return np.zeros(3), np.eye(3)
+    return np.linalg.eigh(n.T @ n / len(n))
+
+
 def scene_flow_correspondences(
     camera: PinholeCamera, depth_a: np.ndarray, depth_b: np.ndarray, flow: np.ndarray, mask_a: np.ndarray,
     max_depth_jump: float = 0.05,

@@ -29,7 +29,7 @@ import numpy as np
 
 from stages.geometry import (invert, matrix_to_quat, matrix_to_rotvec, quat_to_matrix, rotation_angle, rotvec_to_matrix,
                              transform_points)
-from stages.registration import icp, voxel_merge
+from stages.registration import icp, translation_constraint, voxel_merge
 
 
 @dataclass
@@ -40,7 +40,12 @@ class RestRegistrationParams:
     min_points: int = 800  # fewer target points: the segment keeps its correction from before
     min_fitness: float = 0.4  # ICP inlier fraction (at crop_m / 4) below which the result is dropped
     max_rotation_deg: float = 15.0  # a larger correction is not trusted
-    max_shift_m: float = 0.01  # ICP moving the model's centroid more keeps only its rotation
+    # ICP moving the model's centroid more is checked for sliding: the shift is kept along the
+    # directions the target's normals pin (eigenvalue of their mean n n^T at least
+    # slide_ratio of the largest, registration.translation_constraint) and dropped along the
+    # rest (all three dropped: "rotation only", about the centroid)
+    max_shift_m: float = 0.01
+    slide_ratio: float = 0.1
     model_voxel_m: float = 0.003
     normal_radius_m: float = 0.01  # the target's normals for point-to-plane ICP
     # frames of a segment tried for its registration (evenly spaced; 1 = the middle one); the
@@ -62,7 +67,7 @@ class SegmentResult:
     fitness: float = 0.0
     rotation_deg: float = 0.0
     shift_m: float = 0.0
-    outcome: str = "registered"  # registered | rotation only | too few points | poor fit | too large
+    outcome: str = "registered"  # registered | slide removed | rotation only | too few points | poor fit | too large
     frame: int = -1  # the frame it was registered at
     tilt_removed_deg: float = 0.0  # the upright fallback's correction (0: not applied)
 
@@ -138,6 +143,22 @@ def guarded_icp(source: np.ndarray, target: np.ndarray, init: np.ndarray, radius
     return T, fitness
 
 
+def keep_pinned_shift(C: np.ndarray, centroid: np.ndarray, registered: np.ndarray, target: np.ndarray,
+                      p: RestRegistrationParams) -> tuple[np.ndarray, int]:
+    """The world-frame correction ``C`` (4, 4) with the shift it gives ``centroid`` (3,) kept
+    only along the directions the fit of ``registered`` (N, 3, the model after C) onto
+    ``target`` (M, 3) pins (``registration.translation_constraint``: eigenvalue at least
+    ``p.slide_ratio`` of the largest). Returns (C, how many of the 3 directions were kept);
+    the rotation, about the centroid, is C's."""
+    lam, vec = translation_constraint(registered, target, p.crop_m / 4, p.normal_radius_m)
+    pinned = lam >= p.slide_ratio * lam.max() if lam.max() > 0 else np.zeros(3, bool)
+    shift = C[:3, :3] @ centroid + C[:3, 3] - centroid
+    kept = vec[:, pinned] @ (vec[:, pinned].T @ shift)
+    out = C.copy()
+    out[:3, 3] = centroid + kept - C[:3, :3] @ centroid
+    return out, int(pinned.sum())
+
+
 def register_rest_segments(track: np.ndarray, kept: list[int], model_object: np.ndarray,
                            scene_points: Callable[[int], np.ndarray], p: RestRegistrationParams,
                            up: np.ndarray | None = None) -> RestRegistration:
@@ -191,16 +212,17 @@ def register_rest_segments(track: np.ndarray, kept: list[int], model_object: np.
             else:
                 if res.shift_m > p.max_shift_m:
                     # point-to-plane ICP slides along flat faces (a box seen on its top and long
-                    # side has no constraint along its length): keep the rotation, about the centroid
-                    C = C.copy()
-                    C[:3, 3] = centroid - C[:3, :3] @ centroid
-                    res.outcome = "rotation only"
+                    # side has no constraint along its length); a shift that the normals pin
+                    # is the chain's drift, which ICP corrects (the cat's, over 1 cm, when its
+                    # pushes were recorded without depth quantisation)
+                    C, pinned = keep_pinned_shift(C, centroid, transform_points(C, model_w), target, p)
+                    res.outcome = "registered" if pinned == 3 else "slide removed" if pinned else "rotation only"
                 D = invert(track[t]) @ C @ guess
                 C_world = C @ C_world
                 registered = transform_points(C, model_w)
                 close = cKDTree(registered).query(target)[0] < p.crop_m / 4
                 model = voxel_merge(model, transform_points(invert(track[t] @ D), target[close]), p.model_voxel_m)
-        if res.outcome not in ("registered", "rotation only") and p.upright_fallback and up is not None:
+        if res.outcome not in ("registered", "slide removed", "rotation only") and p.upright_fallback and up is not None:
             upright, tilt = upright_pose(track[t] @ D, T_ref, np.asarray(up, dtype=np.float64), centroid)
             if np.degrees(tilt) <= p.max_tilt_deg:
                 D = invert(track[t]) @ upright

@@ -80,18 +80,41 @@ def test_too_few_points_leave_the_track_as_it_was(scene):
     assert np.array_equal(result.track, track)
 
 
-def test_a_sliding_fit_keeps_only_its_rotation(scene):
+def test_a_shift_the_normals_pin_is_kept(scene):
     model, truth, track, scene_points = scene
-    # the chain also put the block 4 mm off: the fit's centroid shift is over a 1 mm limit,
-    # so only its rotation is taken, about the model's centroid
+    # the chain also put the block 4 mm off: the fit's centroid shift is over a 1 mm limit, but
+    # the block's faces face every way, so the shift is the chain's drift and is corrected
     shifted = track.copy()
     shifted[20:, 0, 3] += 0.004
     result = register_rest_segments(shifted, list(range(40)), model, scene_points,
                                     RestRegistrationParams(min_points=500, max_shift_m=0.001))
-    assert [r.outcome for r in result.segments] == ["rotation only"]
+    assert [r.outcome for r in result.segments] == ["registered"]
+    assert result.segments[0].shift_m > 0.003
     assert np.degrees(rotation_angle(result.track[30][:3, :3].T @ truth[30][:3, :3])) < 0.3
-    centroid = model.mean(axis=0)
-    assert np.allclose(transform_points(result.track[30], centroid[None])[0], transform_points(shifted[30], centroid[None])[0], atol=1e-9)
+    assert np.linalg.norm(result.track[30][:3, 3] - truth[30][:3, 3]) < 0.001
+
+
+def test_a_slide_along_a_flat_face_is_dropped():
+    from stages.rest_registration import keep_pinned_shift
+
+    # a 20 x 6 x 5 cm box seen on its top and one long side only: no normal has a component
+    # along its length (x), so a shift along x is a slide; one along y (the side's normal) is not
+    rng = np.random.default_rng(0)
+    top = np.c_[rng.uniform(-0.1, 0.1, 3000), rng.uniform(-0.03, 0.03, 3000), np.full(3000, 0.05)]
+    side = np.c_[rng.uniform(-0.1, 0.1, 3000), np.full(3000, -0.03), rng.uniform(0.0, 0.05, 3000)]
+    seen = np.vstack([top, side])
+    centroid = seen.mean(axis=0)
+    C = make_transform(rotation_about_z(np.radians(2.0)), [0.0, 0.0, 0.0])
+    C[:3, 3] = centroid + np.array([0.015, 0.004, 0.0]) - C[:3, :3] @ centroid  # 1.5 cm along x, 4 mm along y
+    out, pinned = keep_pinned_shift(C, centroid, seen, seen, RestRegistrationParams())
+    assert pinned == 2
+    assert np.allclose(out[:3, :3], C[:3, :3])
+    assert np.allclose(transform_points(out, centroid[None])[0] - centroid, [0.0, 0.004, 0.0], atol=1e-4)
+    # with the short end in view too, every direction is pinned and the whole shift stays
+    end = np.c_[np.full(1500, 0.1), rng.uniform(-0.03, 0.03, 1500), rng.uniform(0.0, 0.05, 1500)]
+    whole = np.vstack([seen, end])
+    out, pinned = keep_pinned_shift(C, centroid, whole, whole, RestRegistrationParams())
+    assert pinned == 3 and np.allclose(out, C)
 
 
 def test_corrections_interpolate_between_segments():
