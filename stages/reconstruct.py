@@ -89,6 +89,12 @@ class LossWeights:
     # 2-3 mm, so an unweighted sum was 2-3x the paper's loss per unit length (0 = unweighted)
     sparsity_sample_spacing_m: float = 0.00625
     pose_smoothness: float = 0.005  # L1 between consecutive frames' pose corrections
+    # a Gaussian prior on each rest segment's pose relative to the first frame's: the squared
+    # rotation (rad^2) and translation (m^2) of its shared twist from frame 0's, summed over the
+    # rests, times these weights (0 = the paper's, none). pose_init registers each rest by ICP
+    # against the first view's points, so a resting pose is measured, not only tracked
+    rest_rotation_prior: float = 0.0  # per rad^2
+    rest_translation_prior: float = 0.0  # per m^2
     # |SDF| at the measured surface points inside each object's mask, truncated at
     # surface_truncation_m (paper units like the depth term; 0 = the paper's, which has none):
     # a direct geometric pull of every frame's pose onto the shared shape. On alone it bent the

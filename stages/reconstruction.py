@@ -435,11 +435,38 @@ def training_losses(scene: DecomposedScene, out: dict, batch: dict, p, phase: st
         losses["pose_smoothness"] = (xi[:, 1:] - xi[:, :-1]).abs().sum(-1).mean()
     else:
         losses["pose_smoothness"] = out["rgb"].new_zeros(())
+    losses["rest_pose_prior"] = (rest_pose_prior(scene, w.rest_rotation_prior, w.rest_translation_prior)
+                                 if phase == "joint" and scene.pose_twists.requires_grad
+                                 and (w.rest_rotation_prior > 0 or w.rest_translation_prior > 0)
+                                 else out["rgb"].new_zeros(()))
     losses["total"] = (w.colour * losses["colour"] + w.depth * losses["depth"] + w.eikonal * losses["eikonal"]
                        + w.sparsity * losses["sparsity"] + w.pose_smoothness * losses["pose_smoothness"]
                        + w.surface * losses["surface"] + w.curvature * losses["curvature"]
-                       + w.solid_core * losses["solid_core"])
+                       + w.solid_core * losses["solid_core"] + losses["rest_pose_prior"])
     return losses
+
+
+def rest_twists(twist_index: torch.Tensor) -> torch.Tensor:
+    """(K, F) bool: the twists (``twist_index`` (K, F)) that later frames share, other than
+    frame 0's: one per rest segment after an object's first, where it lies still."""
+    K, F_ = twist_index.shape
+    out = torch.zeros(K, F_, dtype=torch.bool, device=twist_index.device)
+    frames = torch.arange(F_, device=twist_index.device).expand(K, F_)
+    shared = twist_index != frames
+    out.scatter_(1, torch.where(shared, twist_index, torch.zeros_like(twist_index)), shared)
+    out[:, 0] = False
+    return out
+
+
+def rest_pose_prior(scene: DecomposedScene, rotation_weight: float, translation_weight: float) -> torch.Tensor:
+    """Sum over the objects' rest twists (``rest_twists``) of their squared difference from
+    frame 0's twist, rotation (rad^2) times ``rotation_weight`` plus translation (m^2) times
+    ``translation_weight``: 0 where every rest keeps ``pose_init``'s pose relative to the
+    first frame (to first order)."""
+    rest = rest_twists(scene.twist_index)
+    xi = scene.frame_twists()  # (K, F, 6): translation rho (m), rotation phi (rad)
+    d = (xi - xi[:, :1])[rest]  # (N, 6)
+    return translation_weight * (d[:, :3] ** 2).sum() + rotation_weight * (d[:, 3:] ** 2).sum()
 
 
 def solid_core_loss(obj, core, points: torch.Tensor) -> torch.Tensor:
@@ -505,7 +532,7 @@ def train(scene: DecomposedScene, data: TrainingData, p, device, progress, log) 
         object_sampler = RaySampler(anchor_labels(data.labels, scene.twist_index.cpu()).numpy(), data.robot.numpy(),
                                     p.object_fraction, p.seed, p.frames_per_batch)
     gen = torch.Generator().manual_seed(p.seed)
-    history: dict[str, list] = {k: [] for k in ("total", "colour", "depth", "eikonal", "curvature", "sparsity", "pose_smoothness", "surface", "solid_core", "phase")}
+    history: dict[str, list] = {k: [] for k in ("total", "colour", "depth", "eikonal", "curvature", "sparsity", "pose_smoothness", "rest_pose_prior", "surface", "solid_core", "phase")}
     phases = [("background", sched.background_iterations, "background"),
               ("objects", sched.object_iterations, "objects"),
               ("joint", sched.joint_iterations, p.sampling)]
@@ -829,7 +856,7 @@ def plot_losses(history: dict, path: Path) -> None:
 
     fig, ax = plt.subplots(figsize=(8, 4.5))
     x = np.arange(len(history["total"]))
-    for k in ("total", "colour", "depth", "eikonal", "curvature", "sparsity", "pose_smoothness", "surface", "solid_core"):
+    for k in ("total", "colour", "depth", "eikonal", "curvature", "sparsity", "pose_smoothness", "rest_pose_prior", "surface", "solid_core"):
         y = np.asarray(history[k], dtype=float)
         if (y > 0).any():
             win = max(1, len(y) // 100)

@@ -349,6 +349,30 @@ def test_frames_where_an_object_has_no_mask_share_the_previous_frames_pose():
     assert float(before[0, 2, 1] - scene.pose_twists.detach()[0, 2, 1]) == pytest.approx(1e-3, rel=1e-3)
 
 
+def test_the_rest_prior_pulls_each_rest_twist_towards_frame_0s_and_nothing_else():
+    from stages.reconstruction import rest_pose_prior, rest_twists
+
+    idx = torch.tensor([[0, 0, 2, 3, 3, 3, 6, 6], [0, 1, 2, 3, 4, 5, 6, 7]])
+    # object 0 rests from frame 3 (twist 3) and from frame 6 (twist 6); object 1 never rests
+    assert rest_twists(idx).nonzero().tolist() == [[0, 3], [0, 6]]
+    T = torch.eye(4).repeat(2, 8, 1, 1)
+    bg = BackgroundField([-1.0] * 3, [1.0] * 3, BackgroundFieldParams())
+    objs = [ObjectSDF([-0.05] * 3, [0.05] * 3, ObjectFieldParams()) for _ in range(2)]
+    # centred on its mean twist: frame 0's twist is free, and the prior is on the difference
+    scene = DecomposedScene(bg, objs, T, idx, torch.tensor([True, False]))
+    with torch.no_grad():
+        scene.pose_twists[0, 0] = torch.tensor([0.001, 0, 0, 0, 0, 0.002])
+        scene.pose_twists[0, 3] = torch.tensor([0.001, 0, 0, 0, 0, 0.002])  # as frame 0: no cost
+        scene.pose_twists[0, 6] = torch.tensor([0.002, 0, 0, 0, 0.004, 0.002])  # 1 mm, 4 mrad off
+        scene.pose_twists[1, 2] = 0.3  # a moving frame's twist is free
+    prior = rest_pose_prior(scene, rotation_weight=2.0, translation_weight=3.0)
+    assert float(prior) == pytest.approx(3.0 * 0.001 ** 2 + 2.0 * 0.004 ** 2, rel=1e-4)
+    scene.pose_twists.requires_grad_(True)
+    rest_pose_prior(scene, 2.0, 3.0).backward()
+    moved = (scene.pose_twists.grad != 0).any(-1)
+    assert moved.nonzero().tolist() == [[0, 0], [0, 6]]
+
+
 def test_sparsity_spares_the_band_just_behind_the_background_surface():
     from dataclasses import replace
 
