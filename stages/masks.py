@@ -90,6 +90,14 @@ def poked_proposal(windows: list[tuple[int, int, int]], stamp_ns: int) -> int | 
     return next((pid for pid, a, b in windows if a <= stamp_ns <= b), None)
 
 
+def labels_own_motion(owner: int | None, immovable: set[int]) -> bool:
+    """Whether the motion seen while ``owner`` is poked becomes ``owner``'s mask: not for a
+    proposal the poke events mark pruned. Its poke found it immovable, so what moved was the
+    pusher's fringe or flow noise (scene seed 1: 5098 moving pixels while the fixed thermos
+    was poked gave it a mask, a pose track and a mesh)."""
+    return owner is not None and owner not in immovable
+
+
 def moving_mask(flow_out, flow_in, threshold: float):
     """(H, W) bool: pixels of a frame moving towards the next frame (``flow_out``) or reached
     by moving pixels of the previous frame (``flow_in``, splatted forward)."""
@@ -295,7 +303,7 @@ def run(ctx) -> None:
                                                p.robot_depth_window_px, p.robot_depth_tol_m)
                 m = complete_with_regions(m, free & ~arm_like, p.completion_overlap)
             keep = object_components(m, previous.get(owner), p.min_component_px, p.max_mask_jump_px)
-            if keep.any():
+            if keep.any() and labels_own_motion(owner, immovable):
                 labels[keep] = owner + 1
                 previous[owner] = keep
                 counts[owner] = counts.get(owner, 0) + 1

@@ -281,6 +281,16 @@ def test_pruned_proposals_are_read_from_the_poke_events():
     assert pruned_proposals(events) == {1}
 
 
+def test_a_pruned_proposal_gets_no_mask_of_its_own_motion():
+    from stages.masks import labels_own_motion, poke_windows, poked_proposal, pruned_proposals
+
+    events = [{"proposal": 1, "phase": "start", "stamp_ns": 10}, {"proposal": 1, "phase": "end", "stamp_ns": 20},
+              {"proposal": 1, "phase": "pruned", "stamp_ns": 21},
+              {"proposal": 2, "phase": "start", "stamp_ns": 30}, {"proposal": 2, "phase": "end", "stamp_ns": 40}]
+    windows, immovable = poke_windows(events), pruned_proposals(events)
+    assert [labels_own_motion(poked_proposal(windows, t), immovable) for t in (5, 15, 25, 35)] == [False, False, False, True]
+
+
 def test_a_tipped_object_is_registered_to_its_depth_from_a_coarse_radius_down():
     import trimesh
 
