@@ -856,7 +856,7 @@ def plot_losses(history: dict, path: Path) -> None:
 
     fig, ax = plt.subplots(figsize=(8, 4.5))
     x = np.arange(len(history["total"]))
-    for k in ("total", "colour", "depth", "eikonal", "curvature", "sparsity", "pose_smoothness", "rest_pose_prior", "surface", "solid_core"):
+    for k in (k for k in history if k != "phase"):  # the loss terms, in the order train records them
         y = np.asarray(history[k], dtype=float)
         if (y > 0).any():
             win = max(1, len(y) // 100)
