@@ -181,6 +181,13 @@ class ReconstructParams:
     # partly out of view, gets no rest masks there; on the default scene the box's one cut view
     # would fill 260 rest frames, three quarters of its rays, at an unregistered pose)
     rest_mask_from_border: bool = False
+    # complete each carried rest mask with the above-table regions of its frame that it covers
+    # by this share (0 = off: the carried pixels only). The last moving frame's mask misses what
+    # the pusher hid then; at rest the pusher has left
+    rest_mask_completion_overlap: float = 0.1
+    rest_mask_min_height_m: float = 0.006  # the above-table band, as masks.min/max_height_m
+    rest_mask_max_height_m: float = 0.35
+    rest_mask_robot_margin_px: int = 6  # nothing is added this near the robot mask
     sampling: str = "foreground"  # joint phase: "foreground" (the paper's) or "uniform"
     object_fraction: float = 0.5
     eikonal_points: int = 1024  # per object per iteration, half at ray samples, half uniform in the box
@@ -236,9 +243,15 @@ def run(ctx) -> None:
         geometry = None if p.rest_mask_source == "nearest" else R.MaskGeometry(
             data.K, data.T_world_cam, {k + 1: T_init[i] for i, k in enumerate(object_ids)},
             {k + 1: boxes[k] for k in object_ids})
+        regions = None
+        if p.rest_mask_completion_overlap > 0:
+            regions = R.above_support_regions(data.depth.numpy(), data.dirs.numpy(), data.origin.numpy(),
+                                              np.asarray(plane["normal"]), float(plane["offset"]),
+                                              p.rest_mask_min_height_m, p.rest_mask_max_height_m)
         data.labels = torch.from_numpy(R.rest_frame_labels(data.labels.numpy(), data.robot.numpy(), data.depth.numpy(),
                                                            p.rest_mask_depth_tol_m, geometry, p.rest_mask_window,
-                                                           p.rest_mask_from_border))
+                                                           p.rest_mask_from_border, regions,
+                                                           p.rest_mask_completion_overlap, p.rest_mask_robot_margin_px))
     # from here on object i of the scene (in object_ids' order) has label i + 1
     data.labels = R.relabel(data.labels, object_ids)
     twist_index = twists if twists is not None else torch.arange(len(kept)).expand(len(object_ids), -1)

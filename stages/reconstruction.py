@@ -203,9 +203,25 @@ def anchor_labels(labels: torch.Tensor, twist_index: torch.Tensor) -> torch.Tens
     return out
 
 
+def above_support_regions(depth: np.ndarray, dirs: np.ndarray, origin: np.ndarray, normal: np.ndarray,
+                          offset: float, min_height_m: float, max_height_m: float) -> np.ndarray:
+    """(F, H, W) bool: the pixels of ``depth`` (F, H, W) metres along the camera z (0 = none)
+    whose points (rays ``origin`` (3,) + z ``dirs`` (H, W, 3), camera-z component 1) lie between
+    ``min_height_m`` and ``max_height_m`` above the support plane n.x + offset = 0 (n (3,) up)."""
+    n = np.asarray(normal, dtype=np.float64)
+    h0 = float(np.asarray(origin, dtype=np.float64) @ n) + offset
+    hd = (np.asarray(dirs, dtype=np.float64) @ n).astype(np.float32)
+    out = np.empty(depth.shape, bool)
+    for f in range(len(depth)):  # frame by frame: a (F, H, W) float height would be ~0.5 GB
+        height = h0 + depth[f] * hd
+        out[f] = (depth[f] > 0) & (height > min_height_m) & (height < max_height_m)
+    return out
+
+
 def rest_frame_labels(labels: np.ndarray, robot: np.ndarray, depth: np.ndarray, depth_tol_m: float,
                       geometry: "MaskGeometry | None" = None, window: int = 8,
-                      from_border: bool = True) -> np.ndarray:
+                      from_border: bool = True, regions: np.ndarray | None = None,
+                      completion_overlap: float = 0.1, robot_margin_px: int = 6) -> np.ndarray:
     """Object masks for the frames where an object is at rest (the flow masks only cover it
     while it moves): a frame without object k's mask takes a mask of k from a nearby masked
     frame (the nearest earlier ones; before k's first motion: its first ones), since the object
@@ -220,6 +236,12 @@ def rest_frame_labels(labels: np.ndarray, robot: np.ndarray, depth: np.ndarray, 
     With ``from_border`` False, a source mask touching the image border is not carried: an
     object resting partly out of view cannot be re-registered, and copies of its one cut view
     in every rest frame would outweigh the frames that show it whole.
+    With ``regions`` (F, H, W) bool (the above-table pixels, ``above_support_regions``), each
+    carried mask is then completed with the connected regions of its frame that it covers by at
+    least ``completion_overlap`` (``stages.masks.complete_with_regions``, as the flow masks are):
+    the last moving frame often shows the object partly hidden behind the pusher, which has
+    left by the time it rests. Only pixels no other object holds, off the robot mask dilated by
+    ``robot_margin_px``, are added.
 
     labels (F, H, W) uint8 (object k = k + 1), robot (F, H, W) bool, depth (F, H, W) metres
     (0 = none) -> (F, H, W) uint8."""
@@ -227,6 +249,7 @@ def rest_frame_labels(labels: np.ndarray, robot: np.ndarray, depth: np.ndarray, 
 
     out = labels.copy()
     F_, H, W = labels.shape
+    carried: dict[int, list[int]] = {}
     for k in (int(x) for x in np.unique(labels) if x > 0):
         own = labels == k
         if geometry is not None and k in geometry.boxes:
@@ -237,8 +260,12 @@ def rest_frame_labels(labels: np.ndarray, robot: np.ndarray, depth: np.ndarray, 
         if len(masked) == 0:
             continue
         for f in np.flatnonzero(area == 0):
-            near = masked[masked < f][-window:] if (masked < f).any() else masked[:window]
-            src = near[-1] if geometry is None else near[np.argmax(area[near])]
+            before_first = not (masked < f).any()
+            near = masked[:window] if before_first else masked[masked < f][-window:]
+            if geometry is None:  # the nearest in time: the object is where it was then
+                src = near[0] if before_first else near[-1]
+            else:
+                src = near[np.argmax(area[near])]
             if not from_border and touches_image_border(own[src]):
                 continue
             if geometry is None or k not in geometry.boxes:
@@ -248,6 +275,46 @@ def rest_frame_labels(labels: np.ndarray, robot: np.ndarray, depth: np.ndarray, 
             d_f = depth[f]
             agree = (d_f <= 0) | (d_src <= 0) | (np.abs(d_f - d_src) <= depth_tol_m)
             out[f][mask & ~robot[f] & (out[f] == 0) & agree] = k
+            carried.setdefault(k, []).append(int(f))
+    if regions is not None:
+        by_frame: dict[int, list[int]] = {}
+        for k, frames in carried.items():
+            for f in frames:
+                by_frame.setdefault(f, []).append(k)
+        for f, ks in by_frame.items():
+            out[f] = completed_rest_labels(out[f], ks, regions[f], robot[f], completion_overlap, robot_margin_px)
+    return out
+
+
+def completed_rest_labels(labels: np.ndarray, objects: list[int], region: np.ndarray, robot: np.ndarray,
+                          min_overlap: float, robot_margin_px: int) -> np.ndarray:
+    """One frame's labels (H, W) uint8 with each of ``objects``' masks completed by the
+    connected components of ``region`` (H, W) bool it covers by at least ``min_overlap``
+    (``stages.masks.complete_with_regions``). Only unlabelled pixels off the ``robot`` mask
+    dilated by ``robot_margin_px`` are added; where the components two objects take touch (two
+    resting objects seen against each other form one above-table region), each such pixel goes
+    to the object whose mask is nearest."""
+    import cv2
+    from scipy.ndimage import distance_transform_edt
+
+    from stages.masks import complete_with_regions
+
+    near_robot = robot
+    if robot.any() and robot_margin_px > 0:
+        r = 2 * robot_margin_px + 1
+        near_robot = cv2.dilate(robot.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (r, r))) > 0
+    open_ = region & ~near_robot & (labels == 0)
+    grown = {k: complete_with_regions(labels == k, region & ~near_robot, min_overlap) & open_ for k in objects}
+    out = labels.copy()
+    claims = np.sum([g for g in grown.values()], axis=0) if grown else np.zeros(labels.shape, int)
+    for k, g in grown.items():
+        out[g & (claims == 1)] = k
+    contested = claims > 1
+    if contested.any():
+        ks = [k for k, g in grown.items() if (g & contested).any()]
+        dist = np.stack([np.where(grown[k], distance_transform_edt(labels != k), np.inf) for k in ks])
+        nearest = np.asarray(ks, dtype=out.dtype)[np.argmin(dist, axis=0)]
+        out[contested] = nearest[contested]
     return out
 
 

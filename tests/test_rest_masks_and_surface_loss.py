@@ -10,7 +10,8 @@ import torch
 from stages.decomposed_scene import DecomposedScene
 from stages.neural_fields import BackgroundField, ObjectSDF
 from stages.reconstruct import BackgroundFieldParams, ObjectFieldParams
-from stages.reconstruction import MaskGeometry, anchor_labels, relabel, rest_frame_labels, surface_loss
+from stages.reconstruction import (MaskGeometry, above_support_regions, anchor_labels, relabel, rest_frame_labels,
+                                   surface_loss)
 
 
 def _pushed_block_frames():
@@ -54,6 +55,72 @@ def test_warped_rest_labels_leave_out_the_robot_and_disagreeing_depth():
     out = rest_frame_labels(labels, robot, depth, 0.02, geometry)
     assert out[2, 5, 8] == 0 and out[2, 8, 11] == 0
     assert int((out[2] == 1).sum()) == 14
+
+
+def test_rest_labels_before_the_first_motion_copy_the_first_mask():
+    # the block rests in frames 0-1, moves in frames 2-3 (its mask follows it), rests in 4
+    H, W = 10, 20
+    depth = np.full((5, H, W), 2.0, np.float32)
+    labels = np.zeros((5, H, W), np.uint8)
+    for f, x0 in ((0, 2), (1, 2), (2, 3), (3, 8), (4, 8)):
+        depth[f, 3:7, x0:x0 + 4] = 1.0
+    labels[2, 3:7, 3:7] = 1
+    labels[3, 3:7, 8:12] = 1
+    out = rest_frame_labels(labels, np.zeros((5, H, W), bool), depth, 0.02)
+    # frame 2's mask (1 px from where the block rests; its column 6 shows the table there), not
+    # frame 3's, 6 px away, which would leave nothing that agrees with the depth
+    expected = np.zeros((H, W), bool)
+    expected[3:7, 3:6] = True
+    assert np.array_equal(out[0] == 1, expected) and np.array_equal(out[1] == 1, expected)
+    assert np.array_equal(out[4] == 1, labels[3] == 1)
+
+
+def test_above_support_regions_are_the_pixels_above_the_table_band():
+    # camera at the origin looking down -z at a table z = -1 (normal +z, offset 1)
+    dirs = np.zeros((2, 3, 3))
+    dirs[..., 2] = -1.0
+    depth = np.array([[[1.0, 0.995, 0.9], [0.5, 0.0, 1.2]]], np.float32)  # heights 0, 5 mm, 10 cm, 50 cm
+    out = above_support_regions(depth, dirs, np.zeros(3), np.array([0.0, 0.0, 1.0]), 1.0, 0.006, 0.35)
+    assert out.tolist() == [[[False, False, True], [False, False, False]]]
+
+
+def test_rest_labels_are_completed_with_the_object_region_the_pusher_hid():
+    # frame 0: the block moves with the pusher over its right half (the flow mask is its left
+    # half); frame 1: at rest, the pusher gone, another object touching its top edge
+    H, W = 12, 16
+    depth = np.full((2, H, W), 2.0, np.float32)
+    depth[:, 3:7, 3:9] = 1.0
+    depth[1, 1:3, 3:9] = 1.0  # the other object, labelled 2 at rest
+    labels = np.zeros((2, H, W), np.uint8)
+    labels[0, 3:7, 3:6] = 1
+    labels[1, 1:3, 3:9] = 2
+    labels[0, 1:3, 3:9] = 2
+    robot = np.zeros((2, H, W), bool)
+    robot[0, 3:7, 6:9] = True
+    robot[1, 10:, 14:] = True  # the arm far away, in a corner
+    regions = depth < 1.5
+    out = rest_frame_labels(labels, robot, depth, 0.02, regions=regions, completion_overlap=0.1, robot_margin_px=1)
+    expected = np.zeros((H, W), bool)
+    expected[3:7, 3:9] = True
+    assert np.array_equal(out[1] == 1, expected)  # the whole block, not the other object's pixels
+    assert (out[1, 1:3, 3:9] == 2).all()
+    plain = rest_frame_labels(labels, robot, depth, 0.02)
+    assert int((plain[1] == 1).sum()) == 12  # without regions: the half the flow saw
+
+
+def test_rest_labels_of_two_touching_objects_split_their_region_by_nearness():
+    # two blocks side by side at rest form one above-table region; each carried mask holds
+    # only its block's outer half, so both take the region and share the unlabelled middle
+    H, W = 8, 20
+    depth = np.full((2, H, W), 2.0, np.float32)
+    depth[:, 2:6, 2:18] = 1.0  # block 1: columns 2-9, block 2: columns 10-17
+    labels = np.zeros((2, H, W), np.uint8)
+    labels[0, 2:6, 2:6] = 1
+    labels[0, 2:6, 14:18] = 2
+    out = rest_frame_labels(labels, np.zeros((2, H, W), bool), depth, 0.02, regions=depth < 1.5,
+                            completion_overlap=0.1)
+    assert (out[1, 2:6, 2:10] == 1).all() and (out[1, 2:6, 10:18] == 2).all()
+    assert (out[1][depth[1] > 1.5] == 0).all()
 
 
 def test_anchor_labels_keep_only_frames_at_frame_0s_pose_and_relabel_follows_the_scene_order():
