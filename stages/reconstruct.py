@@ -124,10 +124,13 @@ class Schedule:
     joint_pose_warmup: float = 0.0
     # an object whose first pose (frame 0's twist) is shared by fewer than this share of the
     # kept frames is centred on the mean of its twists instead of holding frame 0's pose
-    # (reconstruction.pose_gauges; 0 = always hold frame 0's, the paper's). The default scene's
-    # box is pushed from its 13th of 398 kept frames on: held, its shape settled where the
-    # later frames put it and every pose after its first push carried a 1 mm offset
-    first_pose_min_share: float = 0.1
+    # (reconstruction.pose_gauges; 0 = always hold frame 0's, the paper's and the default).
+    # At 0.1 it was the default while the frames before an object's first motion were
+    # labelled from a mask the push had already moved (the box's 13 first frames had IoU
+    # 0.30): centred, the box's later poses lost a 1 mm offset. With those labels right, its
+    # first rest turned 0.3-0.5 deg against the later ones instead (rotation mean 0.47 deg,
+    # held 0.19), and the seed-1 duck's, centred, 1.53 deg (held 1.22)
+    first_pose_min_share: float = 0.0
     lr_grid: float = 0.02  # grid features
     lr_network: float = 0.002  # MLP weights and beta
     # translation part of the twists, m per step. 1e-4: with every object in view (the
