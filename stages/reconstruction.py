@@ -241,7 +241,8 @@ def rest_frame_labels(labels: np.ndarray, robot: np.ndarray, depth: np.ndarray, 
     least ``completion_overlap`` (``stages.masks.complete_with_regions``, as the flow masks are):
     the last moving frame often shows the object partly hidden behind the pusher, which has
     left by the time it rests. Only pixels no other object holds, off the robot mask dilated by
-    ``robot_margin_px``, are added.
+    ``robot_margin_px``, are added; one that two objects take goes to the nearer
+    (``completed_rest_labels``).
 
     labels (F, H, W) uint8 (object k = k + 1), robot (F, H, W) bool, depth (F, H, W) metres
     (0 = none) -> (F, H, W) uint8."""
@@ -306,7 +307,7 @@ def completed_rest_labels(labels: np.ndarray, objects: list[int], region: np.nda
     open_ = region & ~near_robot & (labels == 0)
     grown = {k: complete_with_regions(labels == k, region & ~near_robot, min_overlap) & open_ for k in objects}
     out = labels.copy()
-    claims = np.sum([g for g in grown.values()], axis=0) if grown else np.zeros(labels.shape, int)
+    claims = np.sum(list(grown.values()), axis=0)  # how many objects take each pixel
     for k, g in grown.items():
         out[g & (claims == 1)] = k
     contested = claims > 1
