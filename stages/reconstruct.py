@@ -115,6 +115,14 @@ class Schedule:
     object_iterations: int = 300
     joint_iterations: int = 1200
     freeze_poses_last: float = 0.1  # share of the joint iterations at the end with poses fixed
+    # share of the joint iterations at the start with poses fixed (0 = none, the paper's): the
+    # fields settle on the initial poses, with the joint phase's rays, before the poses move.
+    # Started from the true poses (bench/oracle_init.py), poses that moved against a shape only
+    # partly learned drifted off and the shape followed them (the seed-0 duck's rests 0.8-2.1 mm,
+    # the box's 0.1-0.27 deg). At 0.3, from pose_init: seed 0 box rotation mean 0.194 -> 0.093 deg,
+    # duck translation mean 0.060 -> 0.046 cm, cat rotation mean 0.975 -> 1.108 deg; seed 1 duck
+    # 1.217 -> 1.085 deg, cat 0.866 -> 0.795 deg
+    freeze_poses_first: float = 0.3
     # "anchor": the objects phase learns each object from the frames that share frame 0's pose
     # only (its pose there is exact), so later frames register to that shape instead of
     # baking their initial pose errors into it; "all": every frame (the paper's)

@@ -659,7 +659,8 @@ def train(scene: DecomposedScene, data: TrainingData, p, device, progress, log) 
                     prm.grad = None  # Adam leaves parameters without a gradient as they are
             opt.step()
             if pose_opt is not None and scene.pose_twists.requires_grad:
-                pose_opt.step(pose_lr * decay)
+                if frac >= sched.freeze_poses_first:
+                    pose_opt.step(pose_lr * decay)
                 scene.pose_twists.grad = None
             for k in history:
                 history[k].append(phase if k == "phase" else float(losses[k].detach()))

@@ -549,3 +549,51 @@ def test_masks_rendered_only_where_the_occupancy_reaches_are_those_of_every_pixe
             rects = [R.projected_box_rect(Ti[k], o.lo.numpy(), o.hi.numpy(), data) for k, o in enumerate(objects)]
             assert marked < 0.8 * sum((r[2] - r[0]) * (r[3] - r[1]) for r in rects)
             assert marked >= (culled > 0).sum()
+
+
+def test_poses_stay_at_their_start_for_the_first_share_of_the_joint_phase():
+    """``schedule.freeze_poses_first``: 1.0 holds every twist through the joint phase (the
+    fields still learn); 0.0 lets the poses of the frames after the first move."""
+    import logging
+    from dataclasses import replace
+
+    from tqdm import tqdm
+
+    from stages.reconstruct import ReconstructParams
+    from stages.reconstruction import TrainingData, build_scene, train
+
+    w, h, F_ = 24, 18, 3
+    K = np.array([[30.0, 0, w / 2], [0, 30.0, h / 2], [0, 0, 1]])
+    T_wc = np.eye(4)
+    T_wc[:3, 3] = [0.0, 0.0, -0.5]  # looking along +z at the object at the origin
+    u, v = np.meshgrid(np.arange(w), np.arange(h))
+    dirs = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones((h, w))], -1)
+    disc = ((u - w / 2) ** 2 + (v - h / 2) ** 2) < 25
+    rgb = torch.zeros(F_, h, w, 3, dtype=torch.uint8)
+    rgb[:, torch.from_numpy(disc)] = torch.tensor([200, 40, 40], dtype=torch.uint8)
+    depth = torch.from_numpy(np.where(disc, 0.46, 0.8).astype(np.float32)).expand(F_, h, w).clone()
+    labels = torch.from_numpy(disc.astype(np.uint8)).expand(F_, h, w).clone()
+    zmax = depth[0].clone()
+    data = TrainingData(list(range(F_)), rgb, depth, labels, torch.zeros(F_, h, w, dtype=torch.bool), zmax, zmax,
+                        torch.as_tensor(dirs, dtype=torch.float32), torch.as_tensor(T_wc[:3, 3], dtype=torch.float32),
+                        K, T_wc)
+    base = ReconstructParams(rays_per_batch=64, frames_per_batch=0, eikonal_points=32)
+    base = replace(base, losses=replace(base.losses, solid_core=0.0))
+
+    def twists_after_joint_phase(freeze_first: float) -> torch.Tensor:
+        p = replace(base, schedule=replace(base.schedule, background_iterations=0, object_iterations=0,
+                                           joint_iterations=6, freeze_poses_first=freeze_first,
+                                           freeze_poses_last=0.0))
+        torch.manual_seed(0)
+        scene = build_scene(p, ([-1.0] * 3, [1.0] * 3), [([-0.06] * 3, [0.06] * 3)],
+                            torch.eye(4).expand(1, F_, 4, 4).clone())
+        before = [t.detach().clone() for t in scene.objects[0].parameters()]
+        train(scene, data, p, torch.device("cpu"), lambda it, **kw: tqdm(it, disable=True), logging.getLogger("test"))
+        learned = any(not torch.equal(a, b) for a, b in zip(before, scene.objects[0].parameters()))
+        assert learned  # the fields train either way
+        return scene.pose_twists.detach().clone()
+
+    assert twists_after_joint_phase(1.0).abs().max() == 0.0
+    moved = twists_after_joint_phase(0.0)
+    assert moved[0, 0].abs().max() == 0.0  # frame 0 holds the object frame
+    assert moved[0, 1:].abs().max() > 0.0

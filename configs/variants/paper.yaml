@@ -35,3 +35,4 @@ reconstruct:
     lr_poses: 0.001
     lr_pose_rotation: 0.001
     first_pose_min_share: 0.0  # frame 0's pose always held
+    freeze_poses_first: 0.0  # the poses move from the joint phase's first iteration
