@@ -366,7 +366,7 @@ def test_the_rest_prior_pulls_each_rest_twist_towards_frame_0s_and_nothing_else(
         scene.pose_twists[0, 6] = torch.tensor([0.002, 0, 0, 0, 0.004, 0.002])  # 1 mm, 4 mrad off
         scene.pose_twists[1, 2] = 0.3  # a moving frame's twist is free
     prior = rest_pose_prior(scene, rotation_weight=2.0, translation_weight=3.0)
-    assert float(prior) == pytest.approx(3.0 * 0.001 ** 2 + 2.0 * 0.004 ** 2, rel=1e-4)
+    assert float(prior.detach()) == pytest.approx(3.0 * 0.001 ** 2 + 2.0 * 0.004 ** 2, rel=1e-4)
     scene.pose_twists.requires_grad_(True)
     rest_pose_prior(scene, 2.0, 3.0).backward()
     moved = (scene.pose_twists.grad != 0).any(-1)
