@@ -17,22 +17,14 @@ A second run finds everything cached and only prints the table.
 from __future__ import annotations
 
 import argparse
-import subprocess
 from pathlib import Path
 
-from poke_runs import poke_cmd, run_versions
+from poke_runs import poke, run_versions
 
 REPO = Path(__file__).resolve().parents[1]
 VARIANTS = ["full", "no_sparsity", "sparsity_all_frames", "no_fg_sampling", "no_stagewise"]
 METRICS = ["objects.*.rot_mean_deg", "objects.*.rot_max_deg", "objects.*.trans_mean_cm", "objects.*.trans_max_cm",
            "objects.*.chamfer", "objects.*.fscore"]
-
-
-def poke(*args: str) -> str:
-    proc = subprocess.run([*poke_cmd(), *args], cwd=REPO, capture_output=True, text=True)
-    if proc.returncode != 0:
-        raise SystemExit(f"poke {' '.join(args)} failed:\n{proc.stdout or ''}{proc.stderr or ''}")
-    return proc.stdout or ""
 
 
 def run_variant(store: Path, variant: str, extra: list[str]) -> dict[str, str]:

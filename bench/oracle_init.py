@@ -32,8 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ablation import poke
-from poke_runs import run_versions
+from poke_runs import evaluated_folders, poke
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
@@ -90,10 +89,7 @@ def main() -> None:
     ap.add_argument("--out", default=str(REPO / "bench" / "out" / "oracle_init"))
     args, extra = ap.parse_known_args()
     store = Path(args.store)
-    versions = run_versions(poke("run", "evaluate", "--store", str(store), *extra))
-
-    def folder(stage: str) -> Path:
-        return Path(poke("show", f"{stage}@{versions[stage]}", "--path", "--store", str(store)).strip())
+    versions, folder = evaluated_folders(store, extra)
 
     recon = folder("reconstruct")
     manifest = json.loads((recon / "manifest.json").read_text())

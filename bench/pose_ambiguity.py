@@ -29,8 +29,7 @@ import imageio.v3 as iio
 import numpy as np
 import torch
 
-from ablation import poke
-from poke_runs import run_versions
+from poke_runs import evaluated_folders, poke
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
@@ -122,10 +121,7 @@ def main() -> None:
     ap.add_argument("--out", default=str(REPO / "bench" / "out" / "pose_ambiguity"))
     args, extra = ap.parse_known_args()
     store = Path(args.store)
-    versions = run_versions(poke("run", "evaluate", "--store", str(store), *extra))
-
-    def folder(stage: str) -> Path:
-        return Path(poke("show", f"{stage}@{versions[stage]}", "--path", "--store", str(store)).strip())
+    versions, folder = evaluated_folders(store, extra)
 
     torch.set_grad_enabled(False)
     rec = Recording(folder("poke") / "recording.mcap")
