@@ -12,9 +12,10 @@ kept: ICP turns the cut outline along the border. The object frame at the first 
 the centroid of the first mask's points, axes aligned with the world.
 
 Then each rest segment after the first is re-registered against the object's points from
-before its first poke, its proposal's cluster (``stages.rest_registration``,
-``pose_init.rest_registration``): the chain drifts during fast pushes, and a resting object is
-seen whole and sharp.
+before its first poke, its proposal's cluster re-measured on the first rest's averaged depth
+(``stages.rest_registration``, ``pose_init.rest_registration``): the chain drifts during fast
+pushes, and a resting object is seen whole, sharp and for many frames, whose depth is
+averaged (the robot's pixels left out).
 """
 
 from __future__ import annotations
@@ -91,7 +92,7 @@ def track_objects(ctx) -> None:
     from stages.masks import poke_windows, poked_proposal, touches_image_border
     from stages.recording import Recording
     from stages.registration import icp, ransac_rigid, scene_flow_correspondences, visible_in_depth, voxel_merge
-    from stages.rest_registration import register_rest_segments
+    from stages.rest_registration import RestView, mean_depth, register_rest_segments
     from stages.track_smoothing import smooth_motion_frames
 
     p: PoseInitParams = ctx.params.pose_init
@@ -125,9 +126,12 @@ def track_objects(ctx) -> None:
     def above_table(points_w):
         return points_w[points_w @ normal + offset > p.table_clearance_m]
 
-    def scene_points(t):
-        """World points of frame t off the table and off the robot, (M, 3)."""
-        return above_table(transform_points(T_wc, cam.backproject(depth_of(t), ~robot_mask(t))[0]))
+    def rest_view(frames):
+        """What the camera shows over ``frames`` of a rest: their depth averaged per pixel
+        without the robot's pixels; its world points off the table, and a visibility test."""
+        d = mean_depth(np.stack([depth_of(t) for t in frames]), np.stack([robot_mask(t) for t in frames]))
+        return RestView(above_table(transform_points(T_wc, cam.backproject(d)[0])),
+                        lambda points_w, tol: visible_in_depth(cam, transform_points(T_cw, points_w), d, tol))
 
     stamps = rec.stamps_ns()
     windows = poke_windows(rec.poke_events())
@@ -200,7 +204,7 @@ def track_objects(ctx) -> None:
                 seen = label_of[t_model] == obj + 1
                 model_w = above_table(transform_points(T_wc, cam.backproject(depth_of(t_model), seen & ~robot_mask(t_model))[0]))
             result = register_rest_segments(tracks[obj], kept, transform_points(np.linalg.inv(tracks[obj][first]), model_w),
-                                            scene_points, p.rest_registration, up=normal)
+                                            rest_view, p.rest_registration, up=normal)
             tracks[obj] = result.track
             stats[str(obj)]["rest_segments"] = [r.as_dict() for r in result.segments]
             ctx.log.info("object %s: rest segments %s", obj, ", ".join(

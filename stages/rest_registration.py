@@ -2,13 +2,25 @@
 
 A chained track (``pose_init``) drifts during each push: fast motion blurs the flow, and the
 steps undershoot the rotation. While an object rests, though, the camera sees it still and
-whole. So each rest segment after the first is registered by ICP: the object's points at its
-first pose (the caller's model, e.g. its proposal cluster from before any poke) against the
-scene points around the object's predicted place, starting from the previous registered
-segment's correction (carried in the world frame). Each registered
-segment's points join the model. Each segment is registered at its middle frame, or at the
-one of ``candidate_frames`` evenly spaced ones (the middle one among them) where ICP fits
-best: the pusher may still cover the object at the middle frame as it lifts away.
+whole, and for many frames. So each rest segment after the first is registered by ICP: the
+object's points at its first rest (the caller's model, e.g. its proposal cluster from before
+any poke, re-measured on the first segment's averaged depth) against the scene points around
+the object's predicted place, starting from the previous registered segment's correction
+(carried in the world frame). Each registered segment's points join the model.
+
+What makes a rest's registration accurate (the default scene's duck, turned 45-104 deg
+between its rests, and the cat, 29-158 deg; ``bench/rest_registration.py``):
+- the depth of up to ``view_frames`` of the segment's frames, averaged per pixel (the robot's
+  pixels left out: the pusher may still cover the object as it lifts away), for the target
+  and for the first segment's model: a Kinect-like sensor's noise (1-2 mm, in depth steps of
+  about as much) is independent from frame to frame, and a partial view's noise turns the fit;
+- only the model points that the segment's depth would show at the current estimate take
+  part (``visible_tolerance_m``): the side of the object turned away from the camera since
+  the model was seen otherwise pulls the visible points round (the duck's rests were left
+  3-5 deg under-turned);
+- ICP from ``icp_radii_m`` down to 2.5 mm, started at the carried pose and at turns of
+  ``yaw_starts_deg`` about the table normal from it, the fit with the highest inlier share at
+  the last radius kept: a roundish object's partial view has more than one basin in yaw.
 A segment that cannot be registered (too few points, a poor fit) falls back on the table: an
 object pushed across a table keeps its support face unless it topples, so its pose relative to
 the first segment is a turn about the table normal and a slide along the table. The carried
@@ -38,7 +50,9 @@ class RestRegistrationParams:
     min_frames: int = 5  # kept frames at one pose that make a rest segment
     crop_m: float = 0.015  # scene points this close to the predicted model are the target
     min_points: int = 800  # fewer target points: the segment keeps its correction from before
-    min_fitness: float = 0.4  # ICP inlier fraction (at crop_m / 4) below which the result is dropped
+    # ICP's correspondence radii, coarse to fine; the inlier share at the last one is the fit
+    icp_radii_m: tuple[float, ...] = (0.01, 0.005, 0.0025)
+    min_fitness: float = 0.4  # ICP inlier share (of the visible model, at the last radius) below which the result is dropped
     max_rotation_deg: float = 15.0  # a larger correction is not trusted
     # ICP moving the model's centroid more is checked for sliding: the shift is kept along the
     # directions the target's normals pin (eigenvalue of their mean n n^T at least
@@ -48,12 +62,52 @@ class RestRegistrationParams:
     slide_ratio: float = 0.1
     model_voxel_m: float = 0.003
     normal_radius_m: float = 0.01  # the target's normals for point-to-plane ICP
-    # frames of a segment tried for its registration (evenly spaced; 1 = the middle one); the
-    # one whose ICP fits best (inlier share of the model) is kept: at the middle frame the
-    # pusher may still cover the object (the default scene's duck after its last push)
-    candidate_frames: int = 3
+    # frames of a segment whose depth is averaged into its view (evenly spaced; 1 = its
+    # middle frame alone); also the first segment's, which re-measures the model
+    view_frames: int = 30
+    # only model points the view's depth would show (at most this far behind it) take part
+    # in each ICP round (0 = the whole model)
+    visible_tolerance_m: float = 0.005
+    # ICP is also started turned by these angles about the table normal (the carried pose is
+    # 0); the start whose fit is best is kept. Without a table normal: the carried pose only
+    yaw_starts_deg: tuple[float, ...] = (0.0, -6.0, 6.0)
     upright_fallback: bool = True  # an unregistered segment keeps its support face on the table
     max_tilt_deg: float = 20.0  # a carried tilt above this may be a topple: no fallback
+
+
+@dataclass
+class RestView:
+    """What the camera shows while an object rests: ``points`` (M, 3), world points that may be
+    the object (table and robot removed), and ``visible(points_w, tolerance_m)`` -> (N,) bool,
+    which world points (N, 3) its depth image would show (None: every point counts as seen)."""
+
+    points: np.ndarray
+    visible: Callable[[np.ndarray, float], np.ndarray] | None = None
+
+
+def mean_depth(depths: np.ndarray, hidden: np.ndarray | None = None, min_share: float = 0.5) -> np.ndarray:
+    """Per-pixel mean (H, W) of depth images ``depths`` (F, H, W) metres (NaN or 0: no
+    measurement), leaving out the pixels ``hidden`` (F, H, W) bool (the robot's); NaN where
+    fewer than ``min_share`` of the F frames measured the pixel. A static scene's independent
+    per-frame noise falls with the square root of the frames averaged."""
+    d = np.asarray(depths, dtype=np.float64).copy()
+    d[~np.isfinite(d) | (d <= 0)] = np.nan
+    if hidden is not None:
+        d[np.asarray(hidden, dtype=bool)] = np.nan
+    count = np.isfinite(d).sum(axis=0)
+    total = np.nansum(d, axis=0)
+    out = np.full(d.shape[1:], np.nan)
+    enough = (count >= max(1, int(np.ceil(min_share * len(d))))) & (count > 0)
+    out[enough] = total[enough] / count[enough]
+    return out
+
+
+def evenly_spaced(frames: list[int], count: int) -> list[int]:
+    """Up to ``count`` of ``frames``, evenly spaced, first and last included (1: the middle one)."""
+    if count <= 1:
+        return [frames[len(frames) // 2]]
+    picks = np.linspace(0, len(frames) - 1, min(count, len(frames))).round().astype(int)
+    return [frames[i] for i in dict.fromkeys(picks.tolist())]
 
 
 @dataclass
@@ -68,11 +122,13 @@ class SegmentResult:
     rotation_deg: float = 0.0
     shift_m: float = 0.0
     outcome: str = "registered"  # registered | slide removed | rotation only | too few points | poor fit | too large
-    frame: int = -1  # the frame it was registered at
+    views: int = 0  # frames whose depth was averaged into its view
+    yaw_start_deg: float = 0.0  # the start (turn about the table normal) ICP's kept fit began at
     tilt_removed_deg: float = 0.0  # the upright fallback's correction (0: not applied)
 
     def as_dict(self) -> dict:
-        return {"frames": [self.first, self.last], "frame": self.frame, "target_points": self.target_points,
+        return {"frames": [self.first, self.last], "views": self.views, "yaw_start_deg": self.yaw_start_deg,
+                "target_points": self.target_points,
                 "fitness": round(self.fitness, 3), "rotation_deg": round(self.rotation_deg, 2),
                 "shift_cm": round(self.shift_m * 100, 2), "outcome": self.outcome,
                 "tilt_removed_deg": round(self.tilt_removed_deg, 2)}
@@ -98,13 +154,6 @@ def rest_segments(track: np.ndarray, kept: list[int], min_frames: int) -> list[l
             current = [b]
     runs.append(current)
     return [r for r in runs if len(r) >= min_frames]
-
-
-def candidate_frames(segment: list[int], count: int) -> list[int]:
-    """Up to ``count`` frames of ``segment``, evenly spaced, the middle one first."""
-    middle = segment[len(segment) // 2]
-    picks = [segment[i] for i in np.linspace(0, len(segment) - 1, max(count, 1)).round().astype(int)]
-    return [middle] + [t for t in dict.fromkeys(picks) if t != middle][: max(count - 1, 0)]
 
 
 def upright_pose(T: np.ndarray, T_ref: np.ndarray, up: np.ndarray, centroid: np.ndarray) -> tuple[np.ndarray, float]:
@@ -159,22 +208,76 @@ def keep_pinned_shift(C: np.ndarray, centroid: np.ndarray, registered: np.ndarra
     return out, int(pinned.sum())
 
 
+def fit_rest_view(model_w: np.ndarray, view: RestView, start: np.ndarray, p: RestRegistrationParams) -> tuple[np.ndarray, float, int]:
+    """ICP of the model ``model_w`` (N, 3, world, at the predicted pose) onto ``view.points``
+    (the target, M, 3) from the world-frame correction ``start`` (4, 4), through
+    ``p.icp_radii_m``; each round uses only the model points the view would show at the
+    current estimate (when there are enough of them and ``p.visible_tolerance_m`` > 0).
+    Returns (correction C (4, 4), inlier share of the points used at the last radius, how
+    many were used)."""
+    C, fitness, used = np.asarray(start, dtype=np.float64), 0.0, len(model_w)
+    for radius in p.icp_radii_m:
+        source = model_w
+        if view.visible is not None and p.visible_tolerance_m > 0:
+            seen = view.visible(transform_points(C, model_w), p.visible_tolerance_m)
+            if seen.sum() >= 3:
+                source = model_w[seen]
+        used = len(source)
+        C, fitness = guarded_icp(source, view.points, C, radius, p.normal_radius_m, p.max_rotation_deg)
+    return C, fitness, used
+
+
+def turn_about(axis: np.ndarray, degrees: float, point: np.ndarray) -> np.ndarray:
+    """World transform (4, 4) turning by ``degrees`` about the unit ``axis`` (3,) through ``point`` (3,)."""
+    S = np.eye(4)
+    S[:3, :3] = rotvec_to_matrix(np.asarray(axis, dtype=np.float64) * np.radians(degrees))
+    S[:3, 3] = point - S[:3, :3] @ point
+    return S
+
+
+def register_rest_view(model_w: np.ndarray, view: RestView, up: np.ndarray | None,
+                       p: RestRegistrationParams) -> tuple[np.ndarray, float, float]:
+    """``fit_rest_view`` from the predicted pose and from it turned by each of
+    ``p.yaw_starts_deg`` about the table normal ``up`` (3,) through the model's centroid (no
+    ``up``: the predicted pose only); the fit with the highest inlier share, the first of
+    equals. A roundish object's partial view has more than one basin in yaw: the default
+    scene's cat, turned 142 deg since its first view, ended 15 deg off from the predicted pose
+    alone (``tests/data/cat_turned_basin.npz``). Returns (correction C (4, 4), its inlier
+    share, the start's turn in degrees)."""
+    c_w = np.asarray(model_w, dtype=np.float64).mean(axis=0)
+    best = None
+    for yaw in (p.yaw_starts_deg if up is not None else (0.0,)):
+        C, fitness, _ = fit_rest_view(model_w, view, turn_about(up, yaw, c_w) if yaw else np.eye(4), p)
+        if best is None or fitness > best[1]:
+            best = (C, fitness, float(yaw))
+    return best
+
+
 def register_rest_segments(track: np.ndarray, kept: list[int], model_object: np.ndarray,
-                           scene_points: Callable[[int], np.ndarray], p: RestRegistrationParams,
+                           view_of: Callable[[list[int]], RestView], p: RestRegistrationParams,
                            up: np.ndarray | None = None) -> RestRegistration:
     """Register every rest segment after the first one of ``track`` (n, 4, 4, T_world_object).
 
     model_object (N, 3): the object's points in its own frame, seen at the first segment's
-    pose. scene_points(t) -> (M, 3): world points of frame t that may be the object (robot and
-    table removed). Each segment is registered at its middle frame, or at the one of
-    ``p.candidate_frames`` evenly spaced frames where ICP's fitness is highest.
-    up (3,): the table's unit normal in the world, for the upright fallback (None: no fallback).
+    pose. view_of(frames) -> RestView: what the camera shows over those frames of one rest
+    (``stages.pose_init`` averages their depth), called with ``p.view_frames`` evenly spaced
+    frames of a segment. The first segment's view re-measures the model (its points within
+    the last ICP radius of the given one, when there are at least ``p.min_points``).
+    up (3,): the table's unit normal in the world, for the turned ICP starts and the upright
+    fallback (None: the carried start only, no fallback).
     """
     from scipy.spatial import cKDTree  # here, not at the top: every `poke` command imports this module
 
     track = np.asarray(track, dtype=np.float64)
     segments = rest_segments(track, kept, p.min_frames)
     model = np.asarray(model_object, dtype=np.float64)
+    finest = min(p.icp_radii_m)
+    if segments and len(model):
+        first = view_of(evenly_spaced(segments[0], p.view_frames)).points
+        T0 = track[segments[0][0]]
+        near = first[cKDTree(transform_points(T0, model)).query(first)[0] < finest] if len(first) else first
+        if len(near) >= p.min_points:
+            model = voxel_merge(np.zeros((0, 3)), transform_points(invert(T0), near), p.model_voxel_m)
     centroid = model.mean(axis=0) if len(model) else np.zeros(3)
     D = np.eye(4)
     C_world = np.eye(4)
@@ -183,28 +286,22 @@ def register_rest_segments(track: np.ndarray, kept: list[int], model_object: np.
     results = []
     for seg in segments[1:]:
         # the track is constant over a rest segment: one predicted model for all its frames
-        guess = C_world @ track[seg[0]]
+        t = seg[0]
+        guess = C_world @ track[t]
         model_w = transform_points(guess, model)
-        model_tree = cKDTree(model_w)
-        best = None  # (fitness, target points, frame, target, C)
-        for t in candidate_frames(seg, p.candidate_frames):
-            points = scene_points(t)
-            near = model_tree.query(points, distance_upper_bound=p.crop_m)[0] < p.crop_m if len(points) else np.zeros(0, bool)
-            target, C, fitness = points[near], np.eye(4), 0.0
-            if len(target) >= p.min_points:
-                for radius in (p.crop_m, p.crop_m / 2, p.crop_m / 4):
-                    C, fitness = guarded_icp(model_w, target, C, radius, p.normal_radius_m, p.max_rotation_deg)
-            if best is None or (fitness, len(target)) > best[:2]:
-                best = (fitness, len(target), t, target, C)
-        res_fitness, _, t, target, C = best
-        res = SegmentResult(seg[0], seg[-1], len(target), frame=t)
-        if len(target) < p.min_points:
+        frames = evenly_spaced(seg, p.view_frames)
+        view = view_of(frames)
+        points = view.points
+        near = cKDTree(model_w).query(points, distance_upper_bound=p.crop_m)[0] < p.crop_m if len(points) else np.zeros(0, bool)
+        target = RestView(points[near], view.visible)
+        res = SegmentResult(seg[0], seg[-1], len(target.points), views=len(frames))
+        if len(target.points) < p.min_points:
             res.outcome = "too few points"
         else:
-            res.fitness = res_fitness
-            centroid = model_w.mean(axis=0)
+            c_w = model_w.mean(axis=0)
+            C, res.fitness, res.yaw_start_deg = register_rest_view(model_w, target, up, p)
             res.rotation_deg = float(np.degrees(rotation_angle(C[:3, :3])))
-            res.shift_m = float(np.linalg.norm(C[:3, :3] @ centroid + C[:3, 3] - centroid))
+            res.shift_m = float(np.linalg.norm(C[:3, :3] @ c_w + C[:3, 3] - c_w))
             if res.fitness < p.min_fitness:
                 res.outcome = "poor fit"
             elif res.rotation_deg > p.max_rotation_deg:
@@ -215,13 +312,13 @@ def register_rest_segments(track: np.ndarray, kept: list[int], model_object: np.
                     # side has no constraint along its length); a shift that the normals pin
                     # is the chain's drift, which ICP corrects (the cat's, over 1 cm, when its
                     # pushes were recorded without depth quantisation)
-                    C, pinned = keep_pinned_shift(C, centroid, transform_points(C, model_w), target, p)
+                    C, pinned = keep_pinned_shift(C, c_w, transform_points(C, model_w), target.points, p)
                     res.outcome = "registered" if pinned == 3 else "slide removed" if pinned else "rotation only"
                 D = invert(track[t]) @ C @ guess
                 C_world = C @ C_world
                 registered = transform_points(C, model_w)
-                close = cKDTree(registered).query(target)[0] < p.crop_m / 4
-                model = voxel_merge(model, transform_points(invert(track[t] @ D), target[close]), p.model_voxel_m)
+                close = cKDTree(registered).query(target.points)[0] < finest
+                model = voxel_merge(model, transform_points(invert(track[t] @ D), target.points[close]), p.model_voxel_m)
         if res.outcome not in ("registered", "slide removed", "rotation only") and p.upright_fallback and up is not None:
             upright, tilt = upright_pose(track[t] @ D, T_ref, np.asarray(up, dtype=np.float64), centroid)
             if np.degrees(tilt) <= p.max_tilt_deg:

@@ -9,7 +9,8 @@ import pytest
 import trimesh
 
 from stages.geometry import make_transform, rotation_about_z, rotation_angle, transform_points
-from stages.rest_registration import RestRegistrationParams, apply_corrections, register_rest_segments, rest_segments
+from stages.rest_registration import (RestRegistrationParams, RestView, apply_corrections, evenly_spaced, mean_depth,
+                                      register_rest_segments, rest_segments)
 
 
 def l_block_points(count: int = 4000, seed: int = 0) -> np.ndarray:
@@ -31,7 +32,8 @@ def yaw_about(T: np.ndarray, degrees: float) -> np.ndarray:
 def scene():
     """40 frames: rest at T0 (0-9), a push (10-19) turning the block by 30 deg about z, rest at
     T1 (20-39). The chained track undershot the turn by 6 deg and holds that error from frame
-    20 on. scene_points gives the block at its true pose and a far-away distractor."""
+    20 on. view_of(frames) gives the block at its true pose (at the frames' middle one) and a
+    far-away distractor."""
     model = l_block_points()
     T0 = make_transform(None, [0.6, 0.1, 0.03])
     T1 = make_transform(rotation_about_z(np.radians(30.0)), [0.65, 0.12, 0.03])
@@ -44,10 +46,10 @@ def scene():
     distractor = np.random.default_rng(1).uniform([0.9, -0.2, 0.0], [1.0, -0.1, 0.1], (500, 3))
     frames_true = [transform_points(T, model) for T in truth]
 
-    def scene_points(t):
-        return np.vstack([frames_true[t], distractor])
+    def view_of(frames):
+        return RestView(np.vstack([frames_true[frames[len(frames) // 2]], distractor]))
 
-    return model, np.array(truth), track, scene_points
+    return model, np.array(truth), track, view_of
 
 
 def test_rest_segments_are_runs_of_one_pose():
@@ -59,8 +61,8 @@ def test_rest_segments_are_runs_of_one_pose():
 
 
 def test_a_rest_segment_is_registered_and_the_push_interpolated(scene):
-    model, truth, track, scene_points = scene
-    result = register_rest_segments(track, list(range(40)), model, scene_points, RestRegistrationParams(min_points=500))
+    model, truth, track, view_of = scene
+    result = register_rest_segments(track, list(range(40)), model, view_of, RestRegistrationParams(min_points=500))
     assert [r.outcome for r in result.segments] == ["registered"]
     assert result.segments[0].rotation_deg == pytest.approx(6.0, abs=0.5)
     err = [np.degrees(rotation_angle(result.track[t][:3, :3].T @ truth[t][:3, :3])) for t in range(40)]
@@ -73,20 +75,20 @@ def test_a_rest_segment_is_registered_and_the_push_interpolated(scene):
 
 
 def test_too_few_points_leave_the_track_as_it_was(scene):
-    model, truth, track, scene_points = scene
-    result = register_rest_segments(track, list(range(40)), model, scene_points,
+    model, truth, track, view_of = scene
+    result = register_rest_segments(track, list(range(40)), model, view_of,
                                     RestRegistrationParams(min_points=10_000))
     assert [r.outcome for r in result.segments] == ["too few points"]
     assert np.array_equal(result.track, track)
 
 
 def test_a_shift_the_normals_pin_is_kept(scene):
-    model, truth, track, scene_points = scene
+    model, truth, track, view_of = scene
     # the chain also put the block 4 mm off: the fit's centroid shift is over a 1 mm limit, but
     # the block's faces face every way, so the shift is the chain's drift and is corrected
     shifted = track.copy()
     shifted[20:, 0, 3] += 0.004
-    result = register_rest_segments(shifted, list(range(40)), model, scene_points,
+    result = register_rest_segments(shifted, list(range(40)), model, view_of,
                                     RestRegistrationParams(min_points=500, max_shift_m=0.001))
     assert [r.outcome for r in result.segments] == ["registered"]
     assert result.segments[0].shift_m > 0.003
@@ -137,7 +139,7 @@ def tilted_about_x(T: np.ndarray, degrees: float, centroid: np.ndarray) -> np.nd
 
 
 def test_an_unregistered_segment_falls_back_on_the_table(scene):
-    model, truth, track, scene_points = scene
+    model, truth, track, view_of = scene
     # the chain tipped the block by 5 deg and lifted it by 3 mm over the push; the rest cannot
     # be registered (too few points), so only the table says how it lies
     centroid = model.mean(axis=0)
@@ -145,7 +147,7 @@ def test_an_unregistered_segment_falls_back_on_the_table(scene):
     for t in range(10, 40):
         tipped[t] = tilted_about_x(track[t], 5.0 * min((t - 9) / 11, 1.0), centroid)
     up = np.array([0, 0, 1.0])
-    result = register_rest_segments(tipped, list(range(40)), model, scene_points,
+    result = register_rest_segments(tipped, list(range(40)), model, view_of,
                                     RestRegistrationParams(min_points=10_000), up=up)
     seg = result.segments[0]
     assert seg.outcome == "too few points" and seg.tilt_removed_deg == pytest.approx(5.0, abs=0.05)
@@ -158,48 +160,113 @@ def test_an_unregistered_segment_falls_back_on_the_table(scene):
     # without a table normal, or beyond max_tilt_deg (a topple), the pose is left as it was
     for kwargs, params in (({}, RestRegistrationParams(min_points=10_000)),
                            ({"up": up}, RestRegistrationParams(min_points=10_000, max_tilt_deg=4.0))):
-        result = register_rest_segments(tipped, list(range(40)), model, scene_points, params, **kwargs)
+        result = register_rest_segments(tipped, list(range(40)), model, view_of, params, **kwargs)
         assert np.array_equal(result.track, tipped) and result.segments[0].tilt_removed_deg == 0.0
 
 
-def test_a_segment_is_registered_where_the_object_is_seen_best(scene):
-    model, truth, track, scene_points = scene
-    # the pusher still covers the block at the segment's middle frame (30): half its points
-    # are gone there; the last frame shows it whole
-    def occluded(t):
-        points = scene_points(t)
-        return points[points[:, 0] > 0.65] if 21 <= t <= 38 else points
+def test_the_depth_of_a_rest_is_averaged_without_the_robots_pixels():
+    # 30 frames of a flat surface 0.8 m away with 2 mm noise, quantised in 1 mm steps; the
+    # pusher hides the left third in every frame, the next third in 10 of them
+    rng = np.random.default_rng(0)
+    depths = np.round((0.8 + 0.002 * rng.standard_normal((30, 40, 60))) / 0.001) * 0.001
+    hidden = np.zeros(depths.shape, bool)
+    hidden[:, :, :20] = True
+    hidden[:10, :, 20:40] = True
+    depths[3, 5, 50] = np.nan  # a dropout
+    d = mean_depth(depths, hidden)
+    assert np.isnan(d[:, :20]).all()  # hidden in every frame: no measurement
+    assert np.isfinite(d[:, 20:]).all()  # hidden in a third of the frames, or one dropout: averaged
+    assert np.allclose(d[:, 20:40], depths[10:, :, 20:40].mean(axis=0))
+    assert d[5, 50] == pytest.approx(np.delete(depths[:, 5, 50], 3).mean())
+    # the averaged noise is about the single frame's over sqrt(30)
+    assert np.std(d[:, 40:]) < 0.3 * np.std(depths[0, :, 40:])
+    # pixels measured in fewer than half the frames are left out
+    hidden[:16, :, 40:] = True
+    assert np.isnan(mean_depth(depths, hidden)[:, 40:]).all()
 
-    result = register_rest_segments(track, list(range(40)), model, occluded,
-                                    RestRegistrationParams(min_points=500, candidate_frames=3))
-    seg = result.segments[0]
-    assert seg.frame in (20, 39) and seg.outcome == "registered"
-    assert np.degrees(rotation_angle(result.track[30][:3, :3].T @ truth[30][:3, :3])) < 0.3
+
+def test_a_segments_view_frames_are_spread_over_it():
+    frames = list(range(100, 120))
+    assert evenly_spaced(frames, 5) == [100, 105, 110, 114, 119]
+    assert evenly_spaced(frames, 1) == [110]
+    assert evenly_spaced(frames, 50) == frames
 
 
-def test_the_frame_kept_is_the_one_icp_fits_best_not_the_one_with_most_points(scene):
-    model, truth, track, scene_points = scene
-    # at frames 21-38 the pusher hides half the block and its own points crowd in beside it:
-    # more points near the predicted block than the whole block gives, yet half the model
-    # finds no match there
-    pusher = np.random.default_rng(2).uniform([0.0, -0.01, 0.0], [0.01, 0.01, 0.08], (6000, 3))
+def rendered_view(mesh: trimesh.Trimesh, T_world_object: np.ndarray):
+    """The depth image (120, 160) of ``mesh`` at ``T_world_object`` seen by a camera 0.5 m away
+    and 45 deg above the table, as a RestView (its points and its visibility test)."""
+    from stages.camera import PinholeCamera
+    from stages.geometry import invert
+    from stages.registration import visible_in_depth
 
-    def crowded(t):
-        points = scene_points(t)
-        if not 21 <= t <= 38:
-            return points
-        kept = points[points[:, 0] > 0.65]
-        return np.vstack([kept, pusher + [0.655, 0.12, 0.0]])
+    K, w, h = np.array([[300.0, 0, 80], [0, 300.0, 60], [0, 0, 1]]), 160, 120
+    eye = np.array([0.35, 0.0, 0.35])
+    z = -eye / np.linalg.norm(eye)
+    x = np.cross(z, [0, 0, 1.0])
+    x /= np.linalg.norm(x)
+    T_wc = make_transform(np.c_[x, np.cross(z, x), z], eye)
+    placed = mesh.copy()
+    placed.apply_transform(T_world_object)
+    v, u = np.mgrid[0:h, 0:w]
+    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones((h, w))], -1).reshape(-1, 3) @ T_wc[:3, :3].T
+    hits, ray, _ = placed.ray.intersects_location(np.repeat(eye[None], len(rays), 0), rays, multiple_hits=False)
+    depth = np.full(h * w, np.nan)
+    depth[ray] = (hits - eye) @ z
+    depth = depth.reshape(h, w)
+    cam = PinholeCamera(K, w, h)
+    T_cw = invert(T_wc)
+    return RestView(transform_points(T_wc, cam.backproject(depth)[0]),
+                    lambda points_w, tol: visible_in_depth(cam, transform_points(T_cw, points_w), depth, tol))
 
-    p = RestRegistrationParams(min_points=500, candidate_frames=3)
-    result = register_rest_segments(track, list(range(40)), model, crowded, p)
-    seg = result.segments[0]
-    assert seg.frame in (20, 39) and seg.outcome == "registered" and seg.fitness > 0.9
-    assert np.degrees(rotation_angle(result.track[30][:3, :3].T @ truth[30][:3, :3])) < 0.3
-    # at its middle frame alone the fit is worse
-    middle = register_rest_segments(track, list(range(40)), model, crowded,
-                                    RestRegistrationParams(min_points=500, candidate_frames=1)).segments[0]
-    assert middle.frame == 30 and middle.fitness < seg.fitness
+
+def test_the_fit_counts_only_the_model_points_the_view_shows():
+    from stages.rest_registration import fit_rest_view
+
+    # a roundish object (an ellipsoid with a block on one end) modelled all round, seen from
+    # one side: without the visibility test most of the model has no match, and a perfect fit
+    # reads as a poor one (an inlier share under min_fitness, 0.4)
+    mesh = trimesh.util.concatenate([trimesh.creation.icosphere(subdivisions=4).apply_scale([0.05, 0.03, 0.025]),
+                                     trimesh.creation.box(extents=[0.03, 0.02, 0.02]).apply_translation([0.03, 0, 0.025])])
+    model = np.asarray(trimesh.sample.sample_surface(mesh, 3000, seed=0)[0])
+    truth = make_transform(rotation_about_z(np.radians(40.0)), [0.0, 0.0, 0.025])
+    view = rendered_view(mesh, truth)
+    guess = yaw_about(truth, -6.0)
+    C_true = truth @ np.linalg.inv(guess)
+    p = RestRegistrationParams()
+    C, fitness, used = fit_rest_view(transform_points(guess, model), view, np.eye(4), p)
+    assert np.degrees(rotation_angle(C[:3, :3] @ C_true[:3, :3].T)) < 1.0
+    assert fitness > 0.9 and used < 0.5 * len(model)
+    _, fitness_all, used_all = fit_rest_view(transform_points(guess, model), view, np.eye(4),
+                                             RestRegistrationParams(visible_tolerance_m=0.0))
+    assert used_all == len(model) and fitness_all < p.min_fitness
+
+
+def test_a_turned_start_finds_the_basin_the_predicted_pose_misses():
+    # recorded (the default scene's cat at its third rest after a push, turned 142 deg since
+    # its first view): source = the model at the predicted pose, 5.9 deg off; target = the
+    # rest's points near it and its averaged depth (a crop, in 0.1 mm); C_true = the correction
+    # to the true pose (from the simulator)
+    from stages.camera import PinholeCamera
+    from stages.registration import one_openmp_thread, visible_in_depth
+    from stages.rest_registration import fit_rest_view, register_rest_view
+
+    data = np.load(Path(__file__).parent / "data" / "cat_turned_basin.npz")
+    depth = data["depth_dmm"].astype(float) / 1e4
+    depth[depth == 0] = np.nan
+    cam = PinholeCamera(data["K"], depth.shape[1], depth.shape[0])
+    view = RestView(data["target"].astype(float),
+                    lambda points_w, tol: visible_in_depth(cam, transform_points(data["T_cam_world"], points_w), depth, tol))
+    source, C_true = data["source"].astype(float), data["C_true"]
+    off = lambda C: np.degrees(rotation_angle(C[:3, :3] @ C_true[:3, :3].T))  # noqa: E731
+    p = RestRegistrationParams()
+    with one_openmp_thread():  # as pose_init runs it
+        C_one, fitness_one, _ = fit_rest_view(source, view, np.eye(4), p)
+        C, fitness, yaw = register_rest_view(source, view, data["up"], p)
+        C_alone, _, yaw_alone = register_rest_view(source, view, None, p)  # no table normal: one start
+    assert off(np.eye(4)) > 5.0
+    assert off(C_one) > 10.0  # from the predicted pose alone ICP runs into another basin
+    assert off(C) < 1.0 and fitness > fitness_one and yaw != 0.0
+    assert yaw_alone == 0.0 and np.allclose(C_alone, C_one)
 
 
 def test_a_diverging_point_to_plane_step_is_redone_point_to_point():
@@ -216,7 +283,7 @@ def test_a_diverging_point_to_plane_step_is_redone_point_to_point():
     off = lambda C: np.degrees(rotation_angle(C[:3, :3] @ C_true[:3, :3].T))  # noqa: E731
     C_plane, C_guarded = np.eye(4), np.eye(4)
     with one_openmp_thread():  # as pose_init runs it
-        for radius in (0.015, 0.0075, 0.00375):  # RestRegistrationParams' crop_m, /2, /4
+        for radius in (0.015, 0.0075, 0.00375):  # the radii pose_init used when this was recorded
             C_plane, fitness_plane, _ = icp(source, target, C_plane, radius, point_to_plane=True, normal_radius=0.01)
             C_guarded, fitness = guarded_icp(source, target, C_guarded, radius, 0.01, 15.0)
     assert fitness_plane < 0.1 or off(C_plane) > 15, (fitness_plane, off(C_plane))  # point-to-plane alone runs off
