@@ -5,8 +5,10 @@
 Brings the default (or the variant ARGS name) up to `evaluate`, then, for every rest segment
 of the object's `pose_init` track after the first (the ones `stages.rest_registration`
 re-registers):
-- rest registration: ICP (point-to-plane, the registration's crop and radii) of the object's
-  proposal points against the segment's middle frame, started once from `pose_init`'s pose
+- rest registration as it was before 13a8ec8 (one frame, the whole model; the rest
+  registration now averages the rest's depth, uses the visible model points only and several
+  starts: `bench/rest_registration.py`): ICP (point-to-plane, radii 15 / 7.5 / 3.75 mm) of the
+  object's proposal points against the segment's middle frame, started once from `pose_init`'s pose
   and once from the true pose; the rotation (deg) and translation (cm) errors of each start
   and end (errors as `evaluate` defines them: relative to the first frame);
 - reconstruction: the trained scene's mean colour and depth L1 over the pixels of the
@@ -54,7 +56,7 @@ def pose_error(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
 
 
 def icp_from(model: np.ndarray, scene_w: np.ndarray, T_start: np.ndarray, p: RestRegistrationParams) -> np.ndarray:
-    """The rest registration's ICP of ``model`` (N, 3, object frame) placed at ``T_start``
+    """The rest registration's ICP before 13a8ec8 of ``model`` (N, 3, object frame) placed at ``T_start``
     against the scene points (M, 3, world) near it -> the registered T_world_object."""
     from scipy.spatial import cKDTree
 
