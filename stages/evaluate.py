@@ -16,6 +16,11 @@ view (``*_in_view``; the true segmentation shows at least ``in_view_fraction`` o
 largest pixel count over the kept frames). An object pushed out of the image, or hidden
 behind the arm, leaves nothing to track, and its error in those frames says so little about
 the method that the table prints both.
+Also not in the paper: each pose figure over the frames in which the object truly moves
+(``*_moving``: its true pose differs from the previous or the next kept frame's by more than
+``moving_rotation_deg`` or ``moving_translation_m``) and over the others (``*_rest``), with
+their count (``moving_frames``): a rest is seen for many frames and a push for few, so the two
+say where the error is.
 ``tables/init.md`` and ``tables/reconstruction.md`` (+ ``.csv``) print them like the paper's
 Tables I and II.
 """
@@ -34,6 +39,10 @@ class EvaluateParams:
     # a frame shows an object "in view" when its true segmentation holds at least this share
     # of the object's largest pixel count over the kept frames
     in_view_fraction: float = 0.5
+    # a kept frame is "moving" when the object's true pose differs from the previous or the
+    # next kept frame's by more than this turn or shift
+    moving_rotation_deg: float = 0.05
+    moving_translation_m: float = 0.0001
 
 
 def match_objects(ours: dict, seg: dict, label_of_name: dict, object_ids, min_overlap: float, log) -> dict:
@@ -65,10 +74,11 @@ def per_frame_pose_errors(track, gt_poses, name: str, kept):
                                 [np.array(gt_poses[t]["T_world_object"][name]) for t in kept])
 
 
-def pose_error_summary(rot, trans, in_view=None) -> dict:
+def pose_error_summary(rot, trans, in_view=None, moving=None) -> dict:
     """Mean and max of per-frame rotation (deg) and translation (cm) errors (F,) each; with
     ``in_view`` (F,) bool, the same over those frames too (``*_in_view``, None where there is
-    none) and their count (``in_view_frames``)."""
+    none) and their count (``in_view_frames``); with ``moving`` (F,) bool, the same over those
+    frames (``*_moving``) and over the others (``*_rest``), and their count (``moving_frames``)."""
     import numpy as np
 
     out = {"rot_mean_deg": round(float(rot.mean()), 3), "rot_max_deg": round(float(rot.max()), 3),
@@ -78,6 +88,33 @@ def pose_error_summary(rot, trans, in_view=None) -> dict:
         seen = pose_error_summary(rot[sel], trans[sel]) if sel.any() else dict.fromkeys(out)
         out.update({f"{key}_in_view": v for key, v in seen.items()})
         out["in_view_frames"] = int(sel.sum())
+    if moving is not None:
+        sel = np.asarray(moving, dtype=bool)
+        for suffix, part in (("moving", sel), ("rest", ~sel)):
+            summary = pose_error_summary(rot[part], trans[part]) if part.any() else dict.fromkeys(
+                ("rot_mean_deg", "rot_max_deg", "trans_mean_cm", "trans_max_cm"))
+            out.update({f"{key}_{suffix}": v for key, v in summary.items()})
+        out["moving_frames"] = int(sel.sum())
+    return out
+
+
+def moving_frames(T_true, rotation_deg: float, translation_m: float):
+    """Which of the frames (F,) of a true track ``T_true`` (F, 4, 4, T_world_object, kept
+    frames in time order) the object moves in: its pose differs from the previous or the next
+    frame's by more than ``rotation_deg`` or ``translation_m`` (the shift of the object frame's
+    origin) -> (F,) bool."""
+    import numpy as np
+
+    from stages.geometry import rotation_angle
+
+    T = np.asarray(T_true, dtype=np.float64)
+    step = np.zeros(max(len(T) - 1, 0), dtype=bool)
+    for i in range(len(T) - 1):
+        E = np.linalg.inv(T[i]) @ T[i + 1]
+        step[i] = np.degrees(rotation_angle(E[:3, :3])) > rotation_deg or np.linalg.norm(T[i + 1][:3, 3] - T[i][:3, 3]) > translation_m
+    out = np.zeros(len(T), dtype=bool)
+    out[:-1] |= step
+    out[1:] |= step
     return out
 
 
@@ -137,13 +174,15 @@ def run(ctx) -> None:
         errors = {method: per_frame_pose_errors(track[obj], gt_poses, name, kept)
                   for method, track in (("init", init), ("MF", mf_poses), ("ours", refined)) if obj in track}
         view = in_view_frames([int((seg[t] == lab).sum()) for t in kept], p.in_view_fraction)
+        moving = moving_frames([gt_poses[t]["T_world_object"][name] for t in kept], p.moving_rotation_deg,
+                               p.moving_translation_m)
         curves[name] = (errors, view)
         init_results[name] = {"proposal": obj, "mask_iou": round(accumulated_iou((ours[t] == k, seg[t] == lab) for t in frames), 4),
-                              "mask_frames": len(frames), **pose_error_summary(*errors["init"], view)}
-        r = {"proposal": obj, **pose_error_summary(*errors["ours"], view),
+                              "mask_frames": len(frames), **pose_error_summary(*errors["init"], view, moving)}
+        r = {"proposal": obj, **pose_error_summary(*errors["ours"], view, moving),
              **geometry(ctx.inputs["meshes"] / f"object_{obj}.ply", refined[obj], name)}
         if obj in mf_poses:
-            mf_results[name] = {"proposal": obj, **pose_error_summary(*errors["MF"], view),
+            mf_results[name] = {"proposal": obj, **pose_error_summary(*errors["MF"], view, moving),
                                 **geometry(ctx.inputs["mf_meshes"] / f"object_{obj}.ply", mf_poses[obj], name),
                                 "mask_iou": init_results[name]["mask_iou"]}
         r["mask_iou"] = round(accumulated_iou((rendered[t] == k, seg[t] == lab) for t in rendered), 4)
@@ -251,6 +290,16 @@ def write_tables(tables, init_results: dict, results: dict, discovery: dict, mf_
                 lines.append(f"| {name} | {x['in_view_frames']}{of} | {method} | {_f(x['rot_mean_deg_in_view'], '.2f')} / "
                              f"{_f(x['rot_max_deg_in_view'], '.2f')} | {_f(x['trans_mean_cm_in_view'], '.2f')} / "
                              f"{_f(x['trans_max_cm_in_view'], '.2f')} |")
+    if any("moving_frames" in r for r in results.values()):
+        lines += ["", "Table I, moving and resting: the rotation and translation means over the frames in which the "
+                      "object truly moves, and over the others", "",
+                  "| object | frames moving | method | rotation mean, moving / resting (deg) | "
+                  "translation mean, moving / resting (cm) |", "|---|---|---|---|---|"]
+        for name in results:
+            for method, x in rows_of(name):
+                lines.append(f"| {name} | {x['moving_frames']} | {method} | {_f(x['rot_mean_deg_moving'], '.2f')} / "
+                             f"{_f(x['rot_mean_deg_rest'], '.2f')} | {_f(x['trans_mean_cm_moving'], '.3f')} / "
+                             f"{_f(x['trans_mean_cm_rest'], '.3f')} |")
     lines += ["", "Table II: geometry and segmentation (C.D. x1000 m², F-score at 1 cm, N.C.; mask IoU: MF = the initial "
                   "flow masks it was given, ours = rendered)", "",
               "| object | method | C.D. | F-score | N.C. | mask IoU |", "|---|---|---|---|---|---|"]

@@ -105,6 +105,29 @@ def test_pose_errors_in_view_are_summarised_over_the_frames_that_show_the_object
     assert out_of_view_spans([0, 1], [True, True]) == []
 
 
+def test_pose_errors_are_split_into_the_frames_the_object_moves_in_and_the_rest():
+    from stages.evaluate import moving_frames, pose_error_summary
+
+    # at rest, a push turning it 2 deg a frame over frames 3-5, at rest again; a 0.01 deg
+    # wobble at frame 8 is no motion
+    turns = [0, 0, 0, 2, 4, 6, 6, 6, 6.01, 6]
+    T = [make_transform(rotation_about_z(np.radians(a)), [0.6, 0.0, 0.05]) for a in turns]
+    moving = moving_frames(T, 0.05, 1e-4)
+    assert moving.tolist() == [False, False, True, True, True, True, False, False, False, False]
+    # a slide without a turn moves it too
+    slid = [make_transform(None, [0.6 + (0.001 if i >= 5 else 0.0), 0.0, 0.05]) for i in range(8)]
+    assert moving_frames(slid, 0.05, 1e-4).tolist() == [False] * 4 + [True, True] + [False] * 2
+    rot = np.array([0.0, 0.0, 1.0, 3.0, 5.0, 1.0, 0.2, 0.2, 0.2, 0.2])
+    trans = np.full(10, 0.1)
+    s = pose_error_summary(rot, trans, moving=moving)
+    assert s["moving_frames"] == 4
+    assert s["rot_mean_deg_moving"] == pytest.approx(2.5) and s["rot_max_deg_moving"] == 5.0
+    assert s["rot_mean_deg_rest"] == pytest.approx(0.8 / 6, abs=1e-3) and s["trans_mean_cm_rest"] == pytest.approx(0.1)
+    still = pose_error_summary(rot, trans, moving=np.zeros(10, bool))
+    assert still["rot_mean_deg_moving"] is None and still["moving_frames"] == 0
+    assert "moving_frames" not in pose_error_summary(rot, trans)
+
+
 def test_accumulated_iou():
     a = np.zeros((10, 10), bool)
     b = np.zeros((10, 10), bool)
