@@ -268,6 +268,10 @@ def register_rest_segments(track: np.ndarray, kept: list[int], model_object: np.
     """
     from scipy.spatial import cKDTree  # here, not at the top: every `poke` command imports this module
 
+    if not p.icp_radii_m or min(p.icp_radii_m) <= 0:
+        raise ValueError(f"pose_init.rest_registration.icp_radii_m must list positive radii (m), got {list(p.icp_radii_m)}")
+    if not p.yaw_starts_deg:
+        raise ValueError("pose_init.rest_registration.yaw_starts_deg must list at least one start (0 = the carried pose)")
     track = np.asarray(track, dtype=np.float64)
     segments = rest_segments(track, kept, p.min_frames)
     model = np.asarray(model_object, dtype=np.float64)

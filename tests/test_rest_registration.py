@@ -74,6 +74,15 @@ def test_a_rest_segment_is_registered_and_the_push_interpolated(scene):
     assert max(err[10:20]) < 0.6
 
 
+def test_settings_that_cannot_register_are_refused_by_name(scene):
+    model, truth, track, view_of = scene
+    for params, key in ((RestRegistrationParams(icp_radii_m=()), "icp_radii_m"),
+                        (RestRegistrationParams(icp_radii_m=(0.01, 0.0)), "icp_radii_m"),
+                        (RestRegistrationParams(yaw_starts_deg=()), "yaw_starts_deg")):
+        with pytest.raises(ValueError, match=key):
+            register_rest_segments(track, list(range(40)), model, view_of, params)
+
+
 def test_too_few_points_leave_the_track_as_it_was(scene):
     model, truth, track, view_of = scene
     result = register_rest_segments(track, list(range(40)), model, view_of,
