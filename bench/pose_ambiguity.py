@@ -43,7 +43,7 @@ from stages.pose_tracks import read_pose_tracks  # noqa: E402
 from stages.recording import Recording  # noqa: E402
 from stages.registration import icp  # noqa: E402
 from stages.reconstruct import SampleCounts  # noqa: E402
-from stages.rest_registration import RestRegistrationParams, rest_segments  # noqa: E402
+from stages.rest_registration import RestRegistrationParams, evenly_spaced, rest_segments  # noqa: E402
 from stages.se3 import se3_exp, se3_log  # noqa: E402
 
 ALPHAS = (0.0, 0.5, 1.0)
@@ -103,13 +103,6 @@ def scene_loss(scene, data, k: int, frames: list[int], T_target: dict[int, np.nd
     finally:
         scene.T_init.copy_(saved)
     return colour / max(n, 1), depth / max(nd, 1) * 1000
-
-
-def evenly_spaced(items: list, n: int) -> list:
-    """Up to ``n`` of ``items`` spread evenly over them, first and last included."""
-    if n <= 0 or len(items) <= n:
-        return list(items)
-    return [items[int(round(i))] for i in np.linspace(0, len(items) - 1, n)]
 
 
 def main() -> None:

@@ -83,16 +83,16 @@ def pose_error_summary(rot, trans, in_view=None, moving=None) -> dict:
 
     out = {"rot_mean_deg": round(float(rot.mean()), 3), "rot_max_deg": round(float(rot.max()), 3),
            "trans_mean_cm": round(float(trans.mean()), 3), "trans_max_cm": round(float(trans.max()), 3)}
+    none = dict.fromkeys(out)  # a subset without frames
     if in_view is not None:
         sel = np.asarray(in_view, dtype=bool)
-        seen = pose_error_summary(rot[sel], trans[sel]) if sel.any() else dict.fromkeys(out)
+        seen = pose_error_summary(rot[sel], trans[sel]) if sel.any() else none
         out.update({f"{key}_in_view": v for key, v in seen.items()})
         out["in_view_frames"] = int(sel.sum())
     if moving is not None:
         sel = np.asarray(moving, dtype=bool)
         for suffix, part in (("moving", sel), ("rest", ~sel)):
-            summary = pose_error_summary(rot[part], trans[part]) if part.any() else dict.fromkeys(
-                ("rot_mean_deg", "rot_max_deg", "trans_mean_cm", "trans_max_cm"))
+            summary = pose_error_summary(rot[part], trans[part]) if part.any() else none
             out.update({f"{key}_{suffix}": v for key, v in summary.items()})
         out["moving_frames"] = int(sel.sum())
     return out
@@ -105,12 +105,12 @@ def moving_frames(T_true, rotation_deg: float, translation_m: float):
     origin) -> (F,) bool."""
     import numpy as np
 
-    from stages.geometry import rotation_angle
+    from stages.geometry import invert, rotation_angle
 
     T = np.asarray(T_true, dtype=np.float64)
     step = np.zeros(max(len(T) - 1, 0), dtype=bool)
     for i in range(len(T) - 1):
-        E = np.linalg.inv(T[i]) @ T[i + 1]
+        E = invert(T[i]) @ T[i + 1]
         step[i] = np.degrees(rotation_angle(E[:3, :3])) > rotation_deg or np.linalg.norm(T[i + 1][:3, 3] - T[i][:3, 3]) > translation_m
     out = np.zeros(len(T), dtype=bool)
     out[:-1] |= step
