@@ -2,10 +2,10 @@
 
     .venv/bin/python bench/ablation.py [--store artifacts] [--object cat] [ARGS for poke run ...]
 
-For each variant in configs/ablations/ (full, no_sparsity, sparsity_all_frames, no_fg_sampling,
-no_stagewise) it runs `poke run evaluate -c configs/ablations/<variant>.yaml` (every shared
-upstream version is reused: only `reconstruct` and what follows it run per variant), tags the
-variant's
+For each variant in configs/ablations/ (the paper's full, no_sparsity, sparsity_all_frames,
+no_fg_sampling, no_stagewise, and our no_rest_prior) it runs
+`poke run evaluate -c configs/ablations/<variant>.yaml` (every shared upstream version is
+reused: only `reconstruct` and what follows it run per variant), tags the variant's
 `reconstruct`, `mesh` and `evaluate` versions with its name, and writes through
 `poke compare reconstruct@full reconstruct@no_sparsity ... --metrics-of evaluate`:
 - `bench/out/ablation.md` / `.csv`: one row per variant, rotation and translation mean / max
@@ -22,7 +22,7 @@ from pathlib import Path
 from poke_runs import poke, run_versions
 
 REPO = Path(__file__).resolve().parents[1]
-VARIANTS = ["full", "no_sparsity", "sparsity_all_frames", "no_fg_sampling", "no_stagewise"]
+VARIANTS = ["full", "no_sparsity", "sparsity_all_frames", "no_fg_sampling", "no_stagewise", "no_rest_prior"]
 METRICS = ["objects.*.rot_mean_deg", "objects.*.rot_max_deg", "objects.*.trans_mean_cm", "objects.*.trans_max_cm",
            "objects.*.chamfer", "objects.*.fscore"]
 
@@ -37,7 +37,7 @@ def cached_versions(store: Path, extra: list[str]) -> dict[str, dict[str, str] |
     to date, or cached: a stored version matches its key), else None.
 
     The engine's own planner (what `poke status` prints), run in this process for all the
-    variants: five `poke status` processes cost five interpreters importing every stage.
+    variants: six `poke status` processes cost six interpreters importing every stage.
     ``extra`` may hold the -c / -s / --base arguments `poke run` takes.
     """
     import argparse

@@ -92,9 +92,15 @@ class LossWeights:
     # a Gaussian prior on each rest segment's pose relative to the first frame's: the squared
     # rotation (rad^2) and translation (m^2) of its shared twist from frame 0's, summed over the
     # rests, times these weights (0 = the paper's, none). pose_init registers each rest by ICP
-    # against the first view's points, so a resting pose is measured, not only tracked
-    rest_rotation_prior: float = 0.0  # per rad^2
-    rest_translation_prior: float = 0.0  # per m^2
+    # on its depth averaged over up to 30 frames, so a resting pose is measured, not only
+    # tracked, and more finely than the images pin it: started from the true poses, the joint
+    # phase moves the box's rests 0.09 deg off (bench/oracle_init.py). Seed 0 without the
+    # prior, the rests lost to init (box 0.030 -> 0.087 deg, cat 0.095 -> 0.148 deg, duck
+    # 0.003 -> 0.012 cm); at 100 / 1000 they stay within 0.01 deg and 0.01 cm of init while
+    # the moving frames still improve (10 -> 13 of the 15 pose figures better than init on
+    # seed 0, 13 -> 14 on seed 1; 1000 / 10000: 11 and 14)
+    rest_rotation_prior: float = 100.0  # per rad^2
+    rest_translation_prior: float = 1000.0  # per m^2
     # |SDF| at the measured surface points inside each object's mask, truncated at
     # surface_truncation_m (paper units like the depth term; 0 = the paper's, which has none):
     # a direct geometric pull of every frame's pose onto the shared shape. On alone it bent the

@@ -75,7 +75,8 @@ def test_ablation_variants_change_only_the_reconstruction():
                 "sparsity_all_frames": {"reconstruct.losses.sparsity_depth"},
                 "no_fg_sampling": {"reconstruct.sampling"},
                 "no_stagewise": {"reconstruct.schedule.background_iterations", "reconstruct.schedule.object_iterations",
-                                 "reconstruct.schedule.joint_iterations", "reconstruct.schedule.freeze_poses_first"}}
+                                 "reconstruct.schedule.joint_iterations", "reconstruct.schedule.freeze_poses_first"},
+                "no_rest_prior": {"reconstruct.losses.rest_rotation_prior", "reconstruct.losses.rest_translation_prior"}}
     for variant, keys in expected.items():
         cfg = _flat(_config("-c", f"configs/ablations/{variant}.yaml"))
         changed = {k for k in set(full) | set(cfg) if full.get(k) != cfg.get(k)}

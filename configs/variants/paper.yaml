@@ -21,6 +21,8 @@ reconstruct:
     sparsity_sample_spacing_m: 0.0  # the paper's sum over its uniform samples, unweighted
     surface: 0.0  # the paper has neither of our two geometric terms
     solid_core: 0.0
+    rest_rotation_prior: 0.0  # nor a prior on the rests' poses
+    rest_translation_prior: 0.0
   background_field:
     encoding: frequency
     frequencies: 10
