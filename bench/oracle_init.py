@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from poke_runs import evaluated_folders, poke
+from poke_runs import evaluated_folders, output_path, poke, version_folder
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
@@ -95,8 +95,7 @@ def main() -> None:
     manifest = json.loads((recon / "manifest.json").read_text())
     inputs = {}
     for key, ref in manifest["inputs"].items():
-        up = Path(poke("show", f"{ref['stage']}@{ref['version']}", "--path", "--store", str(store)).strip())
-        inputs[key] = up / json.loads((up / "manifest.json").read_text())["outputs"][ref["output"]]["path"]
+        inputs[key] = output_path(version_folder(store, ref["stage"], ref["version"]), ref["output"])
     schema = build_schema([("reconstruct", "reconstruct", reconstruct_stage.ReconstructParams)])
     params = resolve(RawConfig(data={"reconstruct": manifest["params"]["reconstruct"]}), schema).params
     evaluation = json.loads(poke("show", f"evaluate@{versions['evaluate']}", "--json", "--store", str(store)))

@@ -1,9 +1,11 @@
 """What the benchmark scripts share: the `poke` command of this virtualenv, the stage
-versions a `poke run` reported (its lines `  <stage>  <version>  <status> ...`), and the
-folders of the versions a `poke run evaluate` brought up to date."""
+versions a `poke run` reported (its lines `  <stage>  <version>  <status> ...`), a stored
+version's folder and outputs, and the folders of the versions a `poke run evaluate` brought
+up to date."""
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -31,12 +33,18 @@ def poke(*args: str) -> str:
     return proc.stdout or ""
 
 
+def version_folder(store: Path, stage: str, version: str) -> Path:
+    """The folder of ``stage``'s ``version`` in ``store``."""
+    return Path(poke("show", f"{stage}@{version}", "--path", "--store", str(store)).strip())
+
+
+def output_path(version_dir: Path, output: str) -> Path:
+    """Where a stored version (its folder) keeps its output ``output``, from its manifest."""
+    return version_dir / json.loads((version_dir / "manifest.json").read_text())["outputs"][output]["path"]
+
+
 def evaluated_folders(store: Path, extra: list[str]) -> tuple[dict[str, str], Callable[[str], Path]]:
     """Bring the config ``extra`` names (``-c``/``-s`` arguments) up to ``evaluate`` in
     ``store``: its stage -> version, and a function from a stage to that version's folder."""
     versions = run_versions(poke("run", "evaluate", "--store", str(store), *extra))
-
-    def folder(stage: str) -> Path:
-        return Path(poke("show", f"{stage}@{versions[stage]}", "--path", "--store", str(store)).strip())
-
-    return versions, folder
+    return versions, lambda stage: version_folder(store, stage, versions[stage])

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from poke_runs import poke, run_versions
+from poke_runs import output_path, poke, run_versions, version_folder
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
@@ -41,14 +41,6 @@ WITHOUT = ("view_frames=1", "visible_tolerance_m=0", "yaw_starts_deg=[0]", "icp_
            "enabled=false")
 
 
-def folder_of(store: Path, stage: str, version: str) -> Path:
-    return Path(poke("show", f"{stage}@{version}", "--path", "--store", str(store)).strip())
-
-
-def output_path(stage_dir: Path, output: str) -> Path:
-    return stage_dir / json.loads((stage_dir / "manifest.json").read_text())["outputs"][output]["path"]
-
-
 def match_objects(tracks: dict, gt_frames: list[dict], first: int) -> dict:
     """Track id -> the simulated object whose true position at frame ``first`` is nearest the
     track's origin there (the first mask's centroid)."""
@@ -60,11 +52,11 @@ def match_objects(tracks: dict, gt_frames: list[dict], first: int) -> dict:
 def track_errors(store: Path, extra: list[str]) -> dict:
     """Bring `pose_init` up to date under ``extra``; per object its errors (see the module doc)."""
     versions = run_versions(poke("run", "pose_init", "--store", str(store), *extra))
-    pose_dir = folder_of(store, "pose_init", versions["pose_init"])
+    pose_dir = version_folder(store, "pose_init", versions["pose_init"])
     manifest = json.loads((pose_dir / "manifest.json").read_text())
-    frames_dir = folder_of(store, "frames", manifest["inputs"]["frames"]["version"])
+    frames_dir = version_folder(store, "frames", manifest["inputs"]["frames"]["version"])
     kept = json.loads(output_path(frames_dir, "frames").read_text())["kept"]
-    poke_dir = folder_of(store, "poke", manifest["inputs"]["recording"]["version"])
+    poke_dir = version_folder(store, "poke", manifest["inputs"]["recording"]["version"])
     gt_frames = json.loads((poke_dir / "gt" / "poses.json").read_text())["frames"]
     tracks = read_pose_tracks(output_path(pose_dir, "poses"))
     out = {"pose_init": versions["pose_init"], "objects": {}}

@@ -97,7 +97,7 @@ def mean_depth(depths: np.ndarray, hidden: np.ndarray | None = None, min_share: 
     count = np.isfinite(d).sum(axis=0)
     total = np.nansum(d, axis=0)
     out = np.full(d.shape[1:], np.nan)
-    enough = (count >= max(1, int(np.ceil(min_share * len(d))))) & (count > 0)
+    enough = count >= max(1, int(np.ceil(min_share * len(d))))
     out[enough] = total[enough] / count[enough]
     return out
 
