@@ -126,10 +126,11 @@ def track_objects(ctx) -> None:
     def above_table(points_w):
         return points_w[points_w @ normal + offset > p.table_clearance_m]
 
-    def rest_view(frames):
+    def rest_view(frames, min_share):
         """What the camera shows over ``frames`` of a rest: their depth averaged per pixel
-        without the robot's pixels; its world points off the table, and a visibility test."""
-        d = mean_depth(np.stack([depth_of(t) for t in frames]), np.stack([robot_mask(t) for t in frames]))
+        without the robot's pixels (where at least ``min_share`` of them measured it); its
+        world points off the table, and a visibility test."""
+        d = mean_depth(np.stack([depth_of(t) for t in frames]), np.stack([robot_mask(t) for t in frames]), min_share)
         return RestView(above_table(transform_points(T_wc, cam.backproject(d)[0])),
                         lambda points_w, tol: visible_in_depth(cam, transform_points(T_cw, points_w), d, tol))
 

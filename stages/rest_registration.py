@@ -14,6 +14,11 @@ between its rests, and the cat, 29-158 deg; ``bench/rest_registration.py``):
   pixels left out: the pusher may still cover the object as it lifts away), for the target
   and for the first segment's model: a Kinect-like sensor's noise (1-2 mm, in depth steps of
   about as much) is independent from frame to frame, and a partial view's noise turns the fit;
+- a pixel kept in that average where at least ``view_min_share`` (``model_min_share`` for the
+  model's view) of the frames measured it, not half of them: the sensor drops a pixel beside a
+  depth jump in most frames, and at half the averaged outline loses its last pixel wherever the
+  object meets the table behind it but not where a turn has brought a face into view, a bias
+  that slid the default scene's box 1.5 mm along its long side at every later rest;
 - only the model points that the segment's depth would show at the current estimate take
   part (``visible_tolerance_m``): the side of the object turned away from the camera since
   the model was seen otherwise pulls the visible points round (the duck's rests were left
@@ -65,6 +70,10 @@ class RestRegistrationParams:
     # frames of a segment whose depth is averaged into its view (evenly spaced; 1 = its
     # middle frame alone); also the first segment's, which re-measures the model
     view_frames: int = 30
+    # a pixel of a rest's averaged view is kept where at least this share of its frames
+    # measured it; for the first segment's view, which re-measures the model, model_min_share
+    view_min_share: float = 0.3
+    model_min_share: float = 0.3
     # only model points the view's depth would show (at most this far behind it) take part
     # in each ICP round (0 = the whole model)
     visible_tolerance_m: float = 0.005
@@ -254,13 +263,14 @@ def register_rest_view(model_w: np.ndarray, view: RestView, up: np.ndarray | Non
 
 
 def register_rest_segments(track: np.ndarray, kept: list[int], model_object: np.ndarray,
-                           view_of: Callable[[list[int]], RestView], p: RestRegistrationParams,
+                           view_of: Callable[[list[int], float], RestView], p: RestRegistrationParams,
                            up: np.ndarray | None = None) -> RestRegistration:
     """Register every rest segment after the first one of ``track`` (n, 4, 4, T_world_object).
 
     model_object (N, 3): the object's points in its own frame, seen at the first segment's
-    pose. view_of(frames) -> RestView: what the camera shows over those frames of one rest
-    (``stages.pose_init`` averages their depth), called with ``p.view_frames`` evenly spaced
+    pose. view_of(frames, min_share) -> RestView: what the camera shows over those frames of
+    one rest (``stages.pose_init`` averages their depth, a pixel kept where at least
+    ``min_share`` of them measured it), called with ``p.view_frames`` evenly spaced
     frames of a segment. The first segment's view re-measures the model (its points within
     the last ICP radius of the given one, when there are at least ``p.min_points``).
     up (3,): the table's unit normal in the world, for the turned ICP starts and the upright
@@ -277,7 +287,7 @@ def register_rest_segments(track: np.ndarray, kept: list[int], model_object: np.
     model = np.asarray(model_object, dtype=np.float64)
     finest = min(p.icp_radii_m)
     if segments and len(model):
-        first = view_of(evenly_spaced(segments[0], p.view_frames)).points
+        first = view_of(evenly_spaced(segments[0], p.view_frames), p.model_min_share).points
         T0 = track[segments[0][0]]
         near = first[cKDTree(transform_points(T0, model)).query(first)[0] < finest] if len(first) else first
         if len(near) >= p.min_points:
@@ -294,7 +304,7 @@ def register_rest_segments(track: np.ndarray, kept: list[int], model_object: np.
         guess = C_world @ track[t]
         model_w = transform_points(guess, model)
         frames = evenly_spaced(seg, p.view_frames)
-        view = view_of(frames)
+        view = view_of(frames, p.view_min_share)
         points = view.points
         near = cKDTree(model_w).query(points, distance_upper_bound=p.crop_m)[0] < p.crop_m if len(points) else np.zeros(0, bool)
         target = RestView(points[near], view.visible)

@@ -32,7 +32,7 @@ def yaw_about(T: np.ndarray, degrees: float) -> np.ndarray:
 def scene():
     """40 frames: rest at T0 (0-9), a push (10-19) turning the block by 30 deg about z, rest at
     T1 (20-39). The chained track undershot the turn by 6 deg and holds that error from frame
-    20 on. view_of(frames) gives the block at its true pose (at the frames' middle one) and a
+    20 on. view_of(frames, min_share) gives the block at its true pose (at the frames' middle one) and a
     far-away distractor."""
     model = l_block_points()
     T0 = make_transform(None, [0.6, 0.1, 0.03])
@@ -46,7 +46,7 @@ def scene():
     distractor = np.random.default_rng(1).uniform([0.9, -0.2, 0.0], [1.0, -0.1, 0.1], (500, 3))
     frames_true = [transform_points(T, model) for T in truth]
 
-    def view_of(frames):
+    def view_of(frames, min_share):
         return RestView(np.vstack([frames_true[frames[len(frames) // 2]], distractor]))
 
     return model, np.array(truth), track, view_of
@@ -192,6 +192,25 @@ def test_the_depth_of_a_rest_is_averaged_without_the_robots_pixels():
     # pixels measured in fewer than half the frames are left out
     hidden[:16, :, 40:] = True
     assert np.isnan(mean_depth(depths, hidden)[:, 40:]).all()
+
+
+def test_the_averaged_view_keeps_an_outline_the_sensor_drops_at_edges():
+    # a box's top 0.75 m away in front of a table at 0.8 m, 30 frames of the Kinect-like
+    # noise: the pixels beside the 5 cm jump have no measurement in 70% of the frames
+    from stages.depth_noise import DepthNoiseParams, apply_depth_noise
+
+    rng = np.random.default_rng(0)
+    truth = np.full((200, 60), 0.8)
+    truth[:, :30] = 0.75
+    depths = np.stack([apply_depth_noise(truth, DepthNoiseParams(), rng) for _ in range(30)])
+    edge = depths[:, :, 29]  # the box's outermost column
+    assert 0.2 < np.isfinite(edge).mean() < 0.4
+    kept = np.isfinite(mean_depth(depths, None, RestRegistrationParams().view_min_share)[:, 29]).mean()
+    # at half the frames the outline would lose its last column (the box one pixel short on
+    # the side where it meets the table, not where a turn shows its next face)
+    assert np.isfinite(mean_depth(depths, None, 0.5)[:, 29]).mean() < 0.05
+    assert kept > 0.45
+    assert np.isfinite(mean_depth(depths, None, RestRegistrationParams().view_min_share)[:, :29]).all()
 
 
 def test_a_segments_view_frames_are_spread_over_it():
