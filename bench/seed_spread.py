@@ -8,7 +8,9 @@ default's own version) and writes
 - `bench/out/seed_spread.md`: per object and metric, the value at each seed, their mean and
   range, and the issue's target; per seed, how many of the per-object targets it meets;
 - `bench/out/seed_spread.json`: the same numbers.
-A target met at one seed and missed at another is within the training's own spread.
+A target met at one seed and missed at another is within the training's own spread. Per
+seed it also counts the figures that beat `init` (`metrics.init`: the four pose figures and
+the mask IoU of each object, the issue's "each better than init").
 """
 
 from __future__ import annotations
@@ -33,11 +35,24 @@ def meets(value: float, metric: str) -> bool:
     return value <= bound if sense == "<=" else value >= bound
 
 
+# the figures `init` has too, and which way is better
+BEAT_INIT = {"rot_mean_deg": "<", "rot_max_deg": "<", "trans_mean_cm": "<", "trans_max_cm": "<", "mask_iou": ">"}
+
+
+def figures_beating_init(objects: dict, init: dict) -> tuple[int, int]:
+    """(how many, of how many) of each object's ``BEAT_INIT`` figures in ``objects`` are
+    strictly better than the same figure in ``init`` (both: name -> metric -> value)."""
+    better = [objects[n][m] < init[n][m] if sense == "<" else objects[n][m] > init[n][m]
+              for n in objects for m, sense in BEAT_INIT.items()]
+    return sum(better), len(better)
+
+
 def seed_metrics(store: Path, seed: int, extra: list[str]) -> dict:
     """Bring the default at this seed up to date; its evaluate version and per-object metrics."""
     versions = run_versions(poke("run", "evaluate", "-s", f"reconstruct.seed={seed}", "--store", str(store), *extra))
     ev = json.loads(poke("show", f"evaluate@{versions['evaluate']}", "--json", "--store", str(store)))
-    return {"evaluate": versions["evaluate"], "reconstruct": versions["reconstruct"], "objects": ev["metrics"]["objects"]}
+    return {"evaluate": versions["evaluate"], "reconstruct": versions["reconstruct"], "objects": ev["metrics"]["objects"],
+            "init": ev["metrics"]["init"]["objects"]}
 
 
 def spread_table(results: dict[int, dict]) -> str:
@@ -56,6 +71,8 @@ def spread_table(results: dict[int, dict]) -> str:
     total = len(objects) * len(TARGETS)
     lines.append("")
     lines.append("targets met (bold above): " + ", ".join(f"seed {s}: {k} of {total}" for s, k in zip(seeds, met)))
+    beat = [figures_beating_init(results[s]["objects"], results[s]["init"]) for s in seeds]
+    lines.append("figures better than init: " + ", ".join(f"seed {s}: {k} of {n}" for s, (k, n) in zip(seeds, beat)))
     lines.append("versions: " + ", ".join(f"seed {s}: reconstruct {results[s]['reconstruct']}, "
                                           f"evaluate {results[s]['evaluate']}" for s in seeds))
     return "\n".join(lines) + "\n"
