@@ -97,8 +97,8 @@ class LossWeights:
     # phase moves the box's rests 0.09 deg off (bench/oracle_init.py). Seed 0 without the
     # prior, the rests lost to init (box 0.030 -> 0.087 deg, cat 0.095 -> 0.148 deg, duck
     # 0.003 -> 0.012 cm); at 100 / 1000 they stay within 0.01 deg and 0.01 cm of init while
-    # the moving frames still improve (10 -> 13 of the 15 pose figures better than init on
-    # seed 0, 13 -> 14 on seed 1; 1000 / 10000: 11 and 14)
+    # the moving frames still improve (at f2344cc, 10 -> 13 of the 15 pose figures better than
+    # init on seed 0, 13 -> 14 on seed 1; 1000 / 10000: 11 and 14)
     rest_rotation_prior: float = 100.0  # per rad^2
     rest_translation_prior: float = 1000.0  # per m^2
     # |SDF| at the measured surface points inside each object's mask, truncated at

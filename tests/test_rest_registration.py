@@ -205,12 +205,12 @@ def test_the_averaged_view_keeps_an_outline_the_sensor_drops_at_edges():
     depths = np.stack([apply_depth_noise(truth, DepthNoiseParams(), rng) for _ in range(30)])
     edge = depths[:, :, 29]  # the box's outermost column
     assert 0.2 < np.isfinite(edge).mean() < 0.4
-    kept = np.isfinite(mean_depth(depths, None, RestRegistrationParams().view_min_share)[:, 29]).mean()
+    averaged = mean_depth(depths, None, RestRegistrationParams().view_min_share)
+    assert np.isfinite(averaged[:, 29]).mean() > 0.45
+    assert np.isfinite(averaged[:, :29]).all()
     # at half the frames the outline would lose its last column (the box one pixel short on
     # the side where it meets the table, not where a turn shows its next face)
     assert np.isfinite(mean_depth(depths, None, 0.5)[:, 29]).mean() < 0.05
-    assert kept > 0.45
-    assert np.isfinite(mean_depth(depths, None, RestRegistrationParams().view_min_share)[:, :29]).all()
 
 
 def test_a_segments_view_frames_are_spread_over_it():
