@@ -73,7 +73,7 @@ def mesh_figure(store: Path, versions: dict[str, dict[str, str]], name: str, pat
     import trimesh
     from PIL import Image, ImageDraw
 
-    from stages.mesh_extraction import render_turntable
+    from stages.meshing.extraction import render_turntable
 
     tiles = []
     for variant, v in versions.items():

@@ -1,6 +1,6 @@
 """What the geometry metrics give a perfect reconstruction: each ground-truth object's own outer
 surface, meshed by marching cubes of its exact signed distance at a voxel size, scored
-against the ground truth by `stages.mesh_metrics.mesh_metrics` (what `evaluate` uses).
+against the ground truth by `stages.evaluation.mesh_metrics.mesh_metrics` (what `evaluate` uses).
 
     .venv/bin/python bench/mesh_ceiling.py [--voxels 0.001 0.002] [--store artifacts]
                                            [--json bench/out/mesh_ceiling.json]
@@ -34,7 +34,7 @@ def outer_signed_distance(mesh, points: np.ndarray) -> np.ndarray:
     parts (negative inside), or to ``mesh`` itself when it is one part."""
     import open3d as o3d
 
-    from stages.mesh_metrics import closed_parts
+    from stages.evaluation.mesh_metrics import closed_parts
 
     parts, _ = closed_parts(mesh)
     out = np.full(len(points), np.inf)
@@ -63,7 +63,7 @@ def far_share(mesh_gt, mesh_est, threshold_m: float = 0.005, seed: int = 1) -> f
     """Share of ``mesh_gt``'s outer surface samples farther than ``threshold_m`` from ``mesh_est``."""
     import open3d as o3d
 
-    from stages.mesh_metrics import sample_surface
+    from stages.evaluation.mesh_metrics import sample_surface
 
     points, _ = sample_surface(mesh_gt, 30000, seed)
     scene = o3d.t.geometry.RaycastingScene()
@@ -76,7 +76,7 @@ def far_share(mesh_gt, mesh_est, threshold_m: float = 0.005, seed: int = 1) -> f
 def main() -> None:
     import trimesh
 
-    from stages.mesh_metrics import mesh_metrics
+    from stages.evaluation.mesh_metrics import mesh_metrics
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--voxels", type=float, nargs="+", default=[0.001, 0.002])

@@ -40,11 +40,11 @@ sys.path.insert(0, str(REPO))
 from pipeline.config import RawConfig, build_schema, resolve  # noqa: E402
 from pipeline.context import Context  # noqa: E402
 from stages import reconstruct as reconstruct_stage  # noqa: E402
-from stages import reconstruction as R  # noqa: E402
+from stages.neural import training as R  # noqa: E402
 from stages.evaluate import per_frame_pose_errors  # noqa: E402
-from stages.geometry import invert  # noqa: E402
-from stages.pose_tracks import read_pose_tracks  # noqa: E402
-from stages.rest_registration import RestRegistrationParams, rest_segments  # noqa: E402
+from stages.geometry.transforms import invert  # noqa: E402
+from stages.tracking.pose_tracks import read_pose_tracks  # noqa: E402
+from stages.tracking.rest_registration import RestRegistrationParams, rest_segments  # noqa: E402
 
 
 def oracle_tracks(init: dict, gt_frames: list[dict], names: dict[str, str], first: int) -> dict:

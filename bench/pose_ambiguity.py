@@ -3,7 +3,7 @@
     .venv/bin/python bench/pose_ambiguity.py [--object 2 --name duck] [--store artifacts] [ARGS for poke run ...]
 
 Brings the default (or the variant ARGS name) up to `evaluate`, then, for every rest segment
-of the object's `pose_init` track after the first (the ones `stages.rest_registration`
+of the object's `pose_init` track after the first (the ones `stages.tracking.rest_registration`
 re-registers):
 - rest registration as it was before 13a8ec8 (one frame, the whole model; the rest
   registration now averages the rest's depth, uses the visible model points only and several
@@ -36,15 +36,15 @@ from poke_runs import evaluated_folders, poke
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from stages import reconstruction as R  # noqa: E402
-from stages.camera import PinholeCamera  # noqa: E402
-from stages.geometry import invert, rotation_angle, transform_points  # noqa: E402
-from stages.pose_tracks import read_pose_tracks  # noqa: E402
-from stages.recording import Recording  # noqa: E402
-from stages.registration import icp  # noqa: E402
+from stages.neural import training as R  # noqa: E402
+from stages.geometry.camera import PinholeCamera  # noqa: E402
+from stages.geometry.transforms import invert, rotation_angle, transform_points  # noqa: E402
+from stages.tracking.pose_tracks import read_pose_tracks  # noqa: E402
+from stages.recording.mcap_io import Recording  # noqa: E402
+from stages.geometry.registration import icp  # noqa: E402
 from stages.reconstruct import SampleCounts  # noqa: E402
-from stages.rest_registration import RestRegistrationParams, evenly_spaced, rest_segments  # noqa: E402
-from stages.se3 import se3_exp, se3_log  # noqa: E402
+from stages.tracking.rest_registration import RestRegistrationParams, evenly_spaced, rest_segments  # noqa: E402
+from stages.neural.se3 import se3_exp, se3_log  # noqa: E402
 
 ALPHAS = (0.0, 0.5, 1.0)
 

@@ -32,9 +32,9 @@ from poke_runs import output_path, poke, run_versions, version_folder
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from stages.metrics import relative_pose_errors  # noqa: E402
-from stages.pose_tracks import read_pose_tracks  # noqa: E402
-from stages.rest_registration import RestRegistrationParams, rest_segments  # noqa: E402
+from stages.evaluation.pose_metrics import relative_pose_errors  # noqa: E402
+from stages.tracking.pose_tracks import read_pose_tracks  # noqa: E402
+from stages.tracking.rest_registration import RestRegistrationParams, rest_segments  # noqa: E402
 
 PREFIX = "pose_init.rest_registration."
 WITHOUT = ("view_frames=1", "visible_tolerance_m=0", "yaw_starts_deg=[0]", "icp_radii_m=[0.015,0.0075,0.00375]",

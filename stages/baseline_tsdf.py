@@ -41,7 +41,7 @@ def fuse_object(frames, K, width, height, T_world_cam, poses, p: BaselineTSDFPar
     import numpy as np
     import open3d as o3d
 
-    from stages.camera import PinholeCamera
+    from stages.geometry.camera import PinholeCamera
 
     camera = PinholeCamera(np.asarray(K, dtype=float), width, height)
     vol = o3d.pipelines.integration.ScalableTSDFVolume(
@@ -83,7 +83,7 @@ def fuse_object(frames, K, width, height, T_world_cam, poses, p: BaselineTSDFPar
 
 
 def run(ctx) -> None:
-    from stages.registration import one_openmp_thread
+    from stages.geometry.registration import one_openmp_thread
 
     with one_openmp_thread():  # byte-identical tracks from run to run
         track_and_fuse(ctx)
@@ -96,9 +96,9 @@ def track_and_fuse(ctx) -> None:
     import numpy as np
     import trimesh
 
-    from stages.mesh_extraction import remove_small_components, render_turntable, save_mesh
-    from stages.pose_tracks import last_kept_index, read_pose_tracks, write_pose_tracks
-    from stages.recording import Recording
+    from stages.meshing.extraction import remove_small_components, render_turntable, save_mesh
+    from stages.tracking.pose_tracks import last_kept_index, read_pose_tracks, write_pose_tracks
+    from stages.recording.mcap_io import Recording
 
     p: BaselineTSDFParams = ctx.params.baseline_tsdf
     rec = Recording(ctx.inputs["recording"])

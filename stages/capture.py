@@ -9,15 +9,15 @@ from __future__ import annotations
 import json
 
 from pipeline import Stage
-from stages.sim_world import SceneParams
+from stages.sim.world import SceneParams
 
 
 def run(ctx) -> None:
     import imageio.v3 as iio
     import numpy as np
 
-    from stages.depth_noise import depth_to_millimetres
-    from stages.sim_session import open_session
+    from stages.sim.depth_noise import depth_to_millimetres
+    from stages.sim.session import open_session
 
     p: SceneParams = ctx.params.scene
     with open_session(ctx.inputs["world"] / "world.json", p) as session:

@@ -68,7 +68,7 @@ def per_frame_pose_errors(track, gt_poses, name: str, kept):
     """Rotation (deg) and translation (cm) error (len(kept),) each of ``track`` {frame: 4x4}."""
     import numpy as np
 
-    from stages.metrics import relative_pose_errors
+    from stages.evaluation.pose_metrics import relative_pose_errors
 
     return relative_pose_errors([np.asarray(track[t]) for t in kept],
                                 [np.array(gt_poses[t]["T_world_object"][name]) for t in kept])
@@ -105,7 +105,7 @@ def moving_frames(T_true, rotation_deg: float, translation_m: float):
     origin) -> (F,) bool."""
     import numpy as np
 
-    from stages.geometry import invert, rotation_angle
+    from stages.geometry.transforms import invert, rotation_angle
 
     T = np.asarray(T_true, dtype=np.float64)
     step = np.zeros(max(len(T) - 1, 0), dtype=bool)
@@ -136,9 +136,9 @@ def run(ctx) -> None:
     import numpy as np
     import trimesh
 
-    from stages.mesh_metrics import mesh_metrics
-    from stages.metrics import accumulated_iou
-    from stages.pose_tracks import read_pose_tracks
+    from stages.evaluation.mesh_metrics import mesh_metrics
+    from stages.evaluation.pose_metrics import accumulated_iou
+    from stages.tracking.pose_tracks import read_pose_tracks
 
     p: EvaluateParams = ctx.params.evaluate
     gt_dir, masks_dir = ctx.inputs["gt"], ctx.inputs["masks"]

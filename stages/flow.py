@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 from pipeline import Stage
-from stages.optical_flow import FlowParams
+from stages.perception.optical_flow import FlowParams
 
 
 @dataclass
@@ -25,8 +25,8 @@ def run(ctx) -> None:
 
     import numpy as np
 
-    from stages.optical_flow import dis_flow
-    from stages.recording import Recording
+    from stages.perception.optical_flow import dis_flow
+    from stages.recording.mcap_io import Recording
 
     p: FlowStageParams = ctx.params.flow
     rec = Recording(ctx.inputs["recording"])
@@ -44,14 +44,6 @@ def run(ctx) -> None:
     (out / "pairs.json").write_text(json.dumps({"backend": p.backend, "pairs": pairs}, indent=1))
     ctx.metrics["pairs"] = len(pairs)
     ctx.metrics["p99_flow_px_median"] = float(np.median(norms)) if norms else 0.0
-
-
-def load_flow(folder, index: int):
-    """Flow (H, W, 2) float32 from frame ``index`` to ``index + 1`` stored by this stage."""
-    import numpy as np
-
-    with np.load(folder / f"{index:06d}.npz") as data:
-        return data["flow"].astype(np.float32)
 
 
 STAGE = Stage(

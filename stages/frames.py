@@ -37,7 +37,7 @@ def run(ctx) -> None:
     import imageio.v3 as iio
     import numpy as np
 
-    from stages.flow import load_flow
+    from stages.perception.optical_flow import load_flow
 
     p: FrameSelectionParams = ctx.params.frames
     flow_dir, robot_dir = ctx.inputs["flow"], ctx.inputs["robot_masks"]

@@ -70,9 +70,9 @@ def run(ctx) -> None:
     import numpy as np
     import torch
 
-    from stages.mesh_extraction import (average_radiance_colours, extract_isosurface, plane_sdf,
+    from stages.meshing.extraction import (average_radiance_colours, extract_isosurface, plane_sdf,
                                         remove_small_components, render_turntable, save_mesh)
-    from stages.reconstruction import load_scene
+    from stages.neural.training import load_scene
 
     p: MeshParams = ctx.params.mesh
     scene, meta = load_scene(ctx.inputs["checkpoints"])

@@ -12,13 +12,13 @@ The simulator's ground truth goes to the separate ``gt`` output (evaluation only
 from __future__ import annotations
 
 from pipeline import Stage
-from stages.discovery import ProposalParams
-from stages.poking_policy import PokingParams
-from stages.sim_world import SceneParams
+from stages.perception.discovery import ProposalParams
+from stages.poking.policy import PokingParams
+from stages.sim.world import SceneParams
 
 
 def run(ctx) -> None:
-    from stages.poke_session import run_poking
+    from stages.poking.session import run_poking
 
     run_poking(ctx)
 

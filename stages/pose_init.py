@@ -13,7 +13,7 @@ the centroid of the first mask's points, axes aligned with the world.
 
 Then each rest segment after the first is re-registered against the object's points from
 before its first poke, its proposal's cluster re-measured on the first rest's averaged depth
-(``stages.rest_registration``, ``pose_init.rest_registration``): the chain drifts during fast
+(``stages.tracking.rest_registration``, ``pose_init.rest_registration``): the chain drifts during fast
 pushes, and a resting object is seen whole, sharp and for many frames, whose depth is
 averaged (the robot's pixels left out).
 """
@@ -23,7 +23,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from pipeline import Stage
-from stages.rest_registration import RestRegistrationParams
+from stages.tracking.rest_registration import RestRegistrationParams
 
 
 @dataclass
@@ -44,7 +44,7 @@ class PoseInitParams:
     icp_at_image_border: bool = False
     table_clearance_m: float = 0.004  # scene points this close to the table plane are the table
     # each moving frame's pose becomes the Savitzky-Golay average of the kept frames within
-    # this many kept frames of it (stages.track_smoothing; 0 = off): the chained steps are
+    # this many kept frames of it (stages.tracking.smoothing; 0 = off): the chained steps are
     # noisy where the pusher covers a small object, the pushed object's motion is smooth
     motion_smoothing_frames: int = 2
     motion_smoothing_order: int = 2  # the fit's degree: 2 follows a push's acceleration
@@ -63,7 +63,7 @@ def register_to_depth(model_w, target_w, radius_m: float, point_to_plane: bool =
     was placed), and the final fitness."""
     import numpy as np
 
-    from stages.registration import icp
+    from stages.geometry.registration import icp
 
     C, fitness = np.eye(4), 0.0
     if len(model_w) < 3 or len(target_w) < 3:
@@ -74,7 +74,7 @@ def register_to_depth(model_w, target_w, radius_m: float, point_to_plane: bool =
 
 
 def run(ctx) -> None:
-    from stages.registration import one_openmp_thread
+    from stages.geometry.registration import one_openmp_thread
 
     with one_openmp_thread():  # byte-identical tracks from run to run
         track_objects(ctx)
@@ -86,14 +86,14 @@ def track_objects(ctx) -> None:
     import imageio.v3 as iio
     import numpy as np
 
-    from stages.camera import PinholeCamera
-    from stages.flow import load_flow
-    from stages.geometry import make_transform, rotation_angle, transform_points
-    from stages.masks import poke_windows, poked_proposal, touches_image_border
-    from stages.recording import Recording
-    from stages.registration import icp, ransac_rigid, scene_flow_correspondences, visible_in_depth, voxel_merge
-    from stages.rest_registration import RestView, mean_depth, register_rest_segments
-    from stages.track_smoothing import smooth_motion_frames
+    from stages.geometry.camera import PinholeCamera
+    from stages.perception.optical_flow import load_flow
+    from stages.geometry.transforms import make_transform, rotation_angle, transform_points
+    from stages.perception.motion_masks import poke_windows, poked_proposal, touches_image_border
+    from stages.recording.mcap_io import Recording
+    from stages.geometry.registration import icp, ransac_rigid, scene_flow_correspondences, visible_in_depth, voxel_merge
+    from stages.tracking.rest_registration import RestView, mean_depth, register_rest_segments
+    from stages.tracking.smoothing import smooth_motion_frames
 
     p: PoseInitParams = ctx.params.pose_init
     rec = Recording(ctx.inputs["recording"])
@@ -212,7 +212,7 @@ def track_objects(ctx) -> None:
                 f"{r.first}-{r.last} {r.outcome} ({r.rotation_deg:.1f} deg)" for r in result.segments) or "none")
         tracks[obj] = smooth_motion_frames(tracks[obj], kept, p.motion_smoothing_frames, p.rest_registration.min_frames,
                                            p.motion_smoothing_order)
-    from stages.pose_tracks import write_pose_tracks
+    from stages.tracking.pose_tracks import write_pose_tracks
 
     write_pose_tracks(ctx.outputs["poses"], tracks, rec.stamps_ns(),
                       "T_world_object, metres; the object frame: first mask's centroid, world axes")

@@ -9,16 +9,16 @@ from __future__ import annotations
 import json
 
 from pipeline import Stage
-from stages.discovery import ProposalParams
+from stages.perception.discovery import ProposalParams
 
 
 def run(ctx) -> None:
     import imageio.v3 as iio
     import numpy as np
 
-    from stages.camera import PinholeCamera
-    from stages.discovery import detect_proposals
-    from stages.previews import draw_proposals
+    from stages.geometry.camera import PinholeCamera
+    from stages.perception.discovery import detect_proposals
+    from stages.perception.previews import draw_proposals
 
     frame = ctx.inputs["frame"]
     info = json.loads((frame / "camera.json").read_text())

@@ -108,7 +108,7 @@ class LossWeights:
     surface: float = 1.0
     surface_truncation_m: float = 0.01
     # mean max(d, 0) (paper units) of each SDF at the uniform Eikonal points that fall in the
-    # object's carved solid core (stages.space_carving, SolidCoreParams): the unseen inside of
+    # object's carved solid core (stages.neural.space_carving, SolidCoreParams): the unseen inside of
     # an object, below its measured surface, never seen empty, stays solid (0 = the paper's).
     # Without it the box's far bottom corner, which no frame sees, stayed cut 2-3 cm deep
     solid_core: float = 1.0
@@ -166,7 +166,7 @@ class Schedule:
 
 @dataclass
 class SolidCoreParams:
-    """The carving of each object's solid core from the initial poses (stages.space_carving),
+    """The carving of each object's solid core from the initial poses (stages.neural.space_carving),
     used only when ``losses.solid_core`` > 0."""
     voxel_m: float = 0.004
     free_margin_m: float = 0.005  # a voxel this far in front of a measured depth was seen empty
@@ -231,9 +231,9 @@ def run(ctx) -> None:
     import numpy as np
     import torch
 
-    from stages import reconstruction as R
-    from stages.pose_tracks import write_pose_tracks
-    from stages.recording import Recording
+    from stages.neural import training as R
+    from stages.tracking.pose_tracks import write_pose_tracks
+    from stages.recording.mcap_io import Recording
 
     p: ReconstructParams = ctx.params.reconstruct
     torch.manual_seed(p.seed)

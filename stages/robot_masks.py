@@ -26,42 +26,14 @@ class RobotMaskParams:
     dilation_px: int = 4
 
 
-def dilate_mask(mask, radius_px: int):
-    """(H, W) bool ``mask`` grown by a disc of ``radius_px`` pixels."""
-    import cv2
-    import numpy as np
-
-    if radius_px <= 0:
-        return mask
-    k = 2 * radius_px + 1
-    return cv2.dilate(mask.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))) > 0
-
-
-def depth_to_mm_png(depth):
-    """(H, W) metres, inf = nothing -> uint16 millimetres, 0 = nothing (the ROS depth convention)."""
-    import numpy as np
-
-    mm = np.where(np.isfinite(depth), np.rint(depth * 1000.0), 0.0)
-    return np.clip(mm, 0, 65535).astype(np.uint16)
-
-
-def load_arm_depth(depth_dir, frame: int):
-    """The arm's rendered depth at ``frame`` from the ``depth`` output: (H, W) float64 metres,
-    inf where the arm is not."""
-    import imageio.v3 as iio
-    import numpy as np
-
-    mm = iio.imread(depth_dir / f"{frame:06d}.png").astype(np.float64)
-    return np.where(mm > 0, mm / 1000.0, np.inf)
-
-
 def run(ctx) -> None:
     import imageio.v3 as iio
     import numpy as np
 
-    from stages.recording import Recording
+    from stages.recording.mcap_io import Recording
+    from stages.robot.arm_masks import depth_to_mm_png, dilate_mask
     from stages.robot.ur5_model import write_robot_urdf
-    from stages.robot_renderer import RobotRenderer
+    from stages.robot.renderer import RobotRenderer
 
     p: RobotMaskParams = ctx.params.robot_masks
     rec = Recording(ctx.inputs["recording"], require=("color", "depth", "camera_info", "tf_static", "joint_states"))

@@ -12,8 +12,8 @@ import json
 import numpy as np
 
 from pipeline import Stage
-from stages.geometry import rotation_about_z
-from stages.sim_world import SceneParams
+from stages.geometry.transforms import rotation_about_z
+from stages.sim.world import SceneParams
 
 
 def place_objects(footprints: list[float], params: SceneParams) -> list[tuple[float, float, float]]:
@@ -44,7 +44,7 @@ def resting_pose(prepared, timestep_s: float, seconds: float = 2.0) -> tuple[np.
     import pybullet as pb
     import trimesh
 
-    from stages.geometry import quat_to_matrix
+    from stages.geometry.transforms import quat_to_matrix
 
     cid = pb.connect(pb.DIRECT)
     try:
@@ -66,11 +66,11 @@ def resting_pose(prepared, timestep_s: float, seconds: float = 2.0) -> tuple[np.
 
 
 def run(ctx) -> None:
-    from stages.camera import PinholeCamera, look_at
-    from stages.geometry import make_transform
-    from stages.object_models import prepare_object
+    from stages.geometry.camera import PinholeCamera, look_at
+    from stages.geometry.transforms import make_transform
+    from stages.sim.object_models import prepare_object
     from stages.robot.ur5_model import TIP_LINK, UR5_JOINTS, write_robot_urdf
-    from stages.sim_world import object_pose_dict, write_table_texture
+    from stages.sim.world import object_pose_dict, write_table_texture
 
     p: SceneParams = ctx.params.scene
     if not p.objects:

@@ -10,7 +10,7 @@ import pytest
 
 from conftest import POKE_CMD, REPO
 from stages.baseline_tsdf import BaselineTSDFParams, fuse_object
-from stages.geometry import make_transform, rotation_about_z
+from stages.geometry.transforms import make_transform, rotation_about_z
 
 
 def _sphere_frames(radius=0.05, centre_world=(0.0, 0.0, 0.6), n=8, w=160, h=120, f=150.0):

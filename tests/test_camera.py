@@ -5,8 +5,8 @@ import numpy as np
 import pybullet as pb
 import trimesh
 
-from stages.camera import PinholeCamera, gl_view_matrix, linearize_gl_depth, look_at
-from stages.geometry import transform_to_pose
+from stages.geometry.camera import PinholeCamera, gl_view_matrix, linearize_gl_depth, look_at
+from stages.geometry.transforms import transform_to_pose
 
 
 def _tilted_box_pose() -> np.ndarray:

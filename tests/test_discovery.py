@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from stages.camera import PinholeCamera, look_at
-from stages.discovery import ProposalParams, bev_box, detect_proposals
-from stages.poking_policy import PokingParams, check_path_clear, poke_start_end, poking_order
+from stages.geometry.camera import PinholeCamera, look_at
+from stages.perception.discovery import ProposalParams, bev_box, detect_proposals
+from stages.poking.policy import PokingParams, check_path_clear, poke_start_end, poking_order
 
 
 def _rot(a):
@@ -122,7 +122,7 @@ def test_bev_box_of_a_rotated_rectangle():
 
 
 def test_mirrored_and_shortened_pokes_turn_the_object_the_same_way():
-    from stages.poking_policy import candidate_pokes
+    from stages.poking.policy import candidate_pokes
 
     corners = np.array([[0, 0], [2, 0], [2, 1], [0, 1.0]])
     g = poke_start_end(corners, 0.5, 0.5)
@@ -139,7 +139,7 @@ def test_mirrored_and_shortened_pokes_turn_the_object_the_same_way():
 
 
 def test_obstacles_are_extended_to_their_unseen_far_side():
-    from stages.poking_policy import obstacle_boxes
+    from stages.poking.policy import obstacle_boxes
 
     # a cylinder 7 cm wide of which the camera (at +x) saw only the front 3 cm
     seen = np.array([[0.50, -0.035], [0.53, -0.035], [0.53, 0.035], [0.50, 0.035]])
@@ -162,7 +162,7 @@ def test_path_check_rejects_pushing_the_object_into_another():
 
 
 def test_a_poke_that_would_push_the_object_out_of_the_image_is_refused():
-    from stages.poking_policy import moved_box_in_view
+    from stages.poking.policy import moved_box_in_view
 
     # a camera 1 m above the table looking straight down at (0.5, 0): 640 x 480 px, f = 500 px;
     # the image's u axis runs along the world's -y, so at the table it covers y in +-0.64 m

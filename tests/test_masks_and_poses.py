@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from stages.frames import select_frames
-from stages.geometry import make_transform, rotation_about_z
-from stages.masks import clean_mask, moving_mask, poke_windows
-from stages.metrics import accumulated_iou, relative_pose_errors
-from stages.registration import icp, kabsch, one_openmp_thread, ransac_rigid
+from stages.geometry.transforms import make_transform, rotation_about_z
+from stages.perception.motion_masks import clean_mask, moving_mask, poke_windows
+from stages.evaluation.pose_metrics import accumulated_iou, relative_pose_errors
+from stages.geometry.registration import icp, kabsch, one_openmp_thread, ransac_rigid
 
 
 def test_frame_selection_keeps_moving_frames_and_says_why_others_go():
@@ -26,7 +26,7 @@ def test_poke_windows_pair_start_and_end_events():
         {"phase": "start", "proposal": 0, "stamp_ns": 30}, {"phase": "end", "proposal": 0, "stamp_ns": 45},
     ]
     assert poke_windows(events) == [(2, 10, 20), (0, 30, 45)]
-    from stages.masks import poked_proposal
+    from stages.perception.motion_masks import poked_proposal
 
     windows = poke_windows(events)
     assert [poked_proposal(windows, t) for t in (5, 10, 20, 25, 31, 45, 50)] == [None, 2, 2, None, 0, 0, None]
@@ -150,8 +150,8 @@ def _sphere_depth(camera, centre, radius):
 
 
 def test_visible_in_depth_keeps_the_front_of_a_sphere_and_drops_what_is_hidden():
-    from stages.camera import PinholeCamera
-    from stages.registration import visible_in_depth
+    from stages.geometry.camera import PinholeCamera
+    from stages.geometry.registration import visible_in_depth
 
     cam = PinholeCamera.from_fov(160, 120, 150.0)
     centre, radius = np.array([0.0, 0.0, 0.5]), 0.05
@@ -177,7 +177,7 @@ def test_visible_in_depth_keeps_the_front_of_a_sphere_and_drops_what_is_hidden()
 
 
 def test_object_components_keep_the_object_where_it_was_not_the_largest_flow_elsewhere():
-    from stages.masks import object_components
+    from stages.perception.motion_masks import object_components
 
     moving = np.zeros((100, 160), bool)
     moving[40:60, 10:30] = True  # the object, sliding out of the image on the left
@@ -199,8 +199,8 @@ def test_object_components_keep_the_object_where_it_was_not_the_largest_flow_els
 
 
 def test_an_objects_first_mask_must_lie_near_its_proposal():
-    from stages.camera import PinholeCamera, look_at
-    from stages.masks import object_components, proposal_pixels
+    from stages.geometry.camera import PinholeCamera, look_at
+    from stages.perception.motion_masks import object_components, proposal_pixels
 
     # a camera 1 m above the table looking down at the origin, 160 x 100 px, f = 100 px: a
     # proposal's points on a 10 cm square around (0.2, 0) land in a 10 x 10 px patch
@@ -228,7 +228,7 @@ def test_an_objects_first_mask_must_lie_near_its_proposal():
 def test_a_mask_far_below_its_objects_median_area_is_dropped_as_a_sliver(tmp_path):
     import imageio.v3 as iio
 
-    from stages.masks import drop_small_masks
+    from stages.perception.motion_masks import drop_small_masks
 
     # object 1 (label 2): 400 px in four frames, a 30 px sliver in the fifth; object 0
     # (label 1): 100 px everywhere, small but its own usual size
@@ -269,7 +269,7 @@ def test_icp_under_one_openmp_thread_repeats_to_the_bit():
 
 
 def test_an_object_moving_while_another_is_poked_gets_its_own_mask():
-    from stages.masks import bystander_components
+    from stages.perception.motion_masks import bystander_components
 
     last = np.zeros((100, 160), bool)
     last[30:60, 100:130] = True  # the resting object's mask when it last moved (900 px)
@@ -296,7 +296,7 @@ def test_an_object_moving_while_another_is_poked_gets_its_own_mask():
 
 
 def test_pruned_proposals_are_read_from_the_poke_events():
-    from stages.masks import pruned_proposals
+    from stages.perception.motion_masks import pruned_proposals
 
     events = [{"proposal": 0, "phase": "start"}, {"proposal": 0, "phase": "end"},
               {"proposal": 1, "phase": "start"}, {"proposal": 1, "phase": "end"}, {"proposal": 1, "phase": "pruned"},
@@ -305,7 +305,7 @@ def test_pruned_proposals_are_read_from_the_poke_events():
 
 
 def test_a_pruned_proposal_gets_no_mask_of_its_own_motion():
-    from stages.masks import labels_own_motion, poke_windows, poked_proposal, pruned_proposals
+    from stages.perception.motion_masks import labels_own_motion, poke_windows, poked_proposal, pruned_proposals
 
     events = [{"proposal": 1, "phase": "start", "stamp_ns": 10}, {"proposal": 1, "phase": "end", "stamp_ns": 20},
               {"proposal": 1, "phase": "pruned", "stamp_ns": 21},

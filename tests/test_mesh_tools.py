@@ -9,7 +9,7 @@ import pytest
 import trimesh
 from PIL import Image
 
-from stages.mesh_extraction import (
+from stages.meshing.extraction import (
     average_radiance_colours,
     extract_isosurface,
     plane_sdf,
@@ -17,7 +17,7 @@ from stages.mesh_extraction import (
     render_turntable,
     save_mesh,
 )
-from stages.mesh_metrics import CHAMFER_SAMPLES, mesh_metrics, sample_surface
+from stages.evaluation.mesh_metrics import CHAMFER_SAMPLES, mesh_metrics, sample_surface
 
 RADIUS = 0.05
 
@@ -187,7 +187,7 @@ def test_smoothing_the_sdf_removes_grid_scale_ripples_and_keeps_the_cut_sharp():
 
 
 def test_the_support_plane_moves_into_the_object_frame():
-    from stages.geometry import rotvec_to_matrix
+    from stages.geometry.transforms import rotvec_to_matrix
     from stages.mesh import support_plane_in_object_frame
 
     T = np.eye(4)

@@ -10,14 +10,14 @@ import pytest
 import torch
 from torch.nn import functional as F
 
-from stages.decomposed_scene import DecomposedScene
-from stages.geometry import rotvec_to_matrix
-from stages.neural_fields import BackgroundField, ObjectSDF, laplace_cdf, volsdf_density
-from stages.ray_sampling import RaySampler
+from stages.neural.scene import DecomposedScene
+from stages.geometry.transforms import rotvec_to_matrix
+from stages.neural.fields import BackgroundField, ObjectSDF, laplace_cdf, volsdf_density
+from stages.neural.samplers import RaySampler
 from stages.reconstruct import BackgroundFieldParams, ObjectFieldParams, SampleCounts
-from stages.reconstruction import plane_depth, rest_frame_labels, sparsity_weight
-from stages.se3 import se3_exp, se3_log, so3_exp
-from stages.volume_rendering import composite, ray_box_intersection, stratified_samples
+from stages.neural.training import plane_depth, rest_frame_labels, sparsity_weight
+from stages.neural.se3 import se3_exp, se3_log, so3_exp
+from stages.neural.renderers import composite, ray_box_intersection, stratified_samples
 
 
 def test_volsdf_density_matches_the_papers_closed_form():
@@ -134,7 +134,7 @@ def test_rest_frame_labels_do_not_carry_a_mask_cut_by_the_image_border():
 
 
 def test_grid_lookup_split_over_threads_is_the_single_call():
-    from stages.neural_fields import grid_lookup
+    from stages.neural.fields import grid_lookup
 
     threads = torch.get_num_threads()
     torch.set_num_threads(2)
@@ -322,7 +322,7 @@ def test_ray_sampler_draws_a_batch_from_a_few_frames():
 
 
 def test_frames_where_an_object_has_no_mask_share_the_previous_frames_pose():
-    from stages.reconstruction import RowwiseAdam, static_twist_index
+    from stages.neural.training import RowwiseAdam, static_twist_index
 
     labels = torch.zeros(6, 4, 4, dtype=torch.uint8)
     labels[2, 0, 0] = 1  # object 0 moves in frames 2 and 3
@@ -350,7 +350,7 @@ def test_frames_where_an_object_has_no_mask_share_the_previous_frames_pose():
 
 
 def test_the_rest_prior_pulls_each_rest_twist_towards_frame_0s_and_nothing_else():
-    from stages.reconstruction import rest_pose_prior, rest_twists
+    from stages.neural.training import rest_pose_prior, rest_twists
 
     idx = torch.tensor([[0, 0, 2, 3, 3, 3, 6, 6], [0, 1, 2, 3, 4, 5, 6, 7]])
     # object 0 rests from frame 3 (twist 3) and from frame 6 (twist 6); object 1 never rests
@@ -377,7 +377,7 @@ def test_sparsity_spares_the_band_just_behind_the_background_surface():
     from dataclasses import replace
 
     from stages.reconstruct import ReconstructParams
-    from stages.reconstruction import build_scene, training_losses
+    from stages.neural.training import build_scene, training_losses
 
     p = ReconstructParams(losses=replace(ReconstructParams().losses, surface=0.0))  # the batch has no labels
     scene = build_scene(p, ([-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]), [([-0.1] * 3, [0.1] * 3)],
@@ -405,9 +405,9 @@ def test_sparsity_per_unit_length_does_not_depend_on_how_densely_the_ray_is_samp
     loss is the same (and that of the paper's spacing); unweighted, it grows with the count."""
     from dataclasses import replace
 
-    from stages.decomposed_scene import DecomposedScene
+    from stages.neural.scene import DecomposedScene
     from stages.reconstruct import ReconstructParams, SampleCounts
-    from stages.reconstruction import build_scene, training_losses
+    from stages.neural.training import build_scene, training_losses
 
     p = ReconstructParams(losses=replace(ReconstructParams().losses, sparsity_behind_band_m=0.0,
                                          sparsity_visible_only=False, surface=0.0))
@@ -435,7 +435,7 @@ def test_sparsity_per_unit_length_does_not_depend_on_how_densely_the_ray_is_samp
 
 
 def test_a_fixed_small_beta_renders_the_surface_silhouette():
-    from stages.neural_fields import fixed_beta
+    from stages.neural.fields import fixed_beta
 
     obj = ObjectSDF([-0.05] * 3, [0.05] * 3, ObjectFieldParams())  # a sphere (the prior) of radius obj.radius
     r = float(obj.radius)
@@ -462,7 +462,7 @@ def test_a_fixed_small_beta_renders_the_surface_silhouette():
 def test_an_object_whose_first_pose_covers_few_frames_is_centred_on_its_mean_twist(tmp_path):
     from types import SimpleNamespace
 
-    from stages.reconstruction import load_scene, pose_gauges, save_scene
+    from stages.neural.training import load_scene, pose_gauges, save_scene
 
     # object 0 moves from frame 1 on (its frame-0 twist covers 1 of 5 frames), object 1 from
     # frame 3 on (3 of 5)
@@ -511,7 +511,7 @@ def test_masks_rendered_only_where_the_occupancy_reaches_are_those_of_every_pixe
     objects (one pushed between the frames, one seen obliquely near the image's edge) the
     labels equal rendering every pixel of the image, and far fewer pixels are rendered than
     the boxes' rectangles hold."""
-    from stages import reconstruction as R
+    from stages.neural import training as R
 
     objects, bg = _two_objects_and_background()
     T = torch.eye(4).repeat(2, 2, 1, 1)
@@ -560,7 +560,7 @@ def test_poses_stay_at_their_start_for_the_first_share_of_the_joint_phase():
     from tqdm import tqdm
 
     from stages.reconstruct import ReconstructParams
-    from stages.reconstruction import TrainingData, build_scene, train
+    from stages.neural.training import TrainingData, build_scene, train
 
     w, h, F_ = 24, 18, 3
     K = np.array([[30.0, 0, w / 2], [0, 30.0, h / 2], [0, 0, 1]])

@@ -87,7 +87,7 @@ def test_recording_is_byte_identical_when_rerun(tiny_store):
 def test_reader_gives_frames_without_mcap_knowledge(tiny_store):
     import numpy as np
 
-    from stages.recording import Recording
+    from stages.recording.mcap_io import Recording
 
     rec = Recording(Path(_show(tiny_store, "poke")["path"]) / "recording.mcap")
     assert rec.image_size == (320, 160)
@@ -151,8 +151,8 @@ def test_robot_masks_match_the_simulators_segmentation_of_the_arm(tiny_store):
     assert tp / (tp + fn) > 0.99  # every arm pixel is masked
     assert tp / (tp + fp) > 0.95  # the rest: arm parts hidden behind the object
     # the rendered arm depth agrees with the recorded depth where the arm is seen
-    from stages.recording import Recording
-    from stages.robot_masks import load_arm_depth
+    from stages.recording.mcap_io import Recording
+    from stages.robot.arm_masks import load_arm_depth
 
     rec = Recording(Path(_show(tiny_store, "poke")["path"]) / "recording.mcap")
     depth_dir = Path(_show(tiny_store, "robot_masks")["path"]) / "depth"
@@ -171,7 +171,7 @@ def test_flow_is_stored_per_pair_and_quiet_on_the_static_background(tiny_store):
     import imageio.v3 as iio
     import numpy as np
 
-    from stages.flow import load_flow
+    from stages.perception.optical_flow import load_flow
 
     _poke(tiny_store, "run", "flow", *TINY)
     m = _show(tiny_store, "flow")
@@ -196,8 +196,8 @@ def test_flow_is_stored_per_pair_and_quiet_on_the_static_background(tiny_store):
 def test_dis_flow_recovers_a_known_shift():
     import numpy as np
 
-    from stages.object_models import procedural_texture
-    from stages.optical_flow import dis_flow
+    from stages.sim.object_models import procedural_texture
+    from stages.perception.optical_flow import dis_flow
 
     img = procedural_texture(3, 256)
     shifted = np.roll(img, (2, 3), axis=(0, 1))  # 3 px right, 2 px down

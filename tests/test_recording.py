@@ -12,8 +12,8 @@ import pytest
 from mcap.reader import make_reader
 from mcap_ros2.writer import Writer as Ros2Writer
 
-from stages.geometry import make_transform, rotvec_to_matrix
-from stages.recording import (
+from stages.geometry.transforms import make_transform, rotvec_to_matrix
+from stages.recording.mcap_io import (
     CAMERA_FRAME,
     TOPIC_TYPES,
     TOPICS,

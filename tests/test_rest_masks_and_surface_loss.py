@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 import torch
 
-from stages.decomposed_scene import DecomposedScene
-from stages.neural_fields import BackgroundField, ObjectSDF
+from stages.neural.scene import DecomposedScene
+from stages.neural.fields import BackgroundField, ObjectSDF
 from stages.reconstruct import BackgroundFieldParams, ObjectFieldParams
-from stages.reconstruction import (MaskGeometry, above_support_regions, anchor_labels, relabel, rest_frame_labels,
+from stages.neural.training import (MaskGeometry, above_support_regions, anchor_labels, relabel, rest_frame_labels,
                                    surface_loss)
 
 

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from stages.geometry import make_transform, rotation_about_z, rotation_angle, transform_points
-from stages.rest_registration import (RestRegistrationParams, RestView, apply_corrections, evenly_spaced, mean_depth,
+from stages.geometry.transforms import make_transform, rotation_about_z, rotation_angle, transform_points
+from stages.tracking.rest_registration import (RestRegistrationParams, RestView, apply_corrections, evenly_spaced, mean_depth,
                                       register_rest_segments, rest_segments)
 
 
@@ -106,7 +106,7 @@ def test_a_shift_the_normals_pin_is_kept(scene):
 
 
 def test_a_slide_along_a_flat_face_is_dropped():
-    from stages.rest_registration import keep_pinned_shift
+    from stages.tracking.rest_registration import keep_pinned_shift
 
     # a 20 x 6 x 5 cm box seen on its top and one long side only: no normal has a component
     # along its length (x), so a shift along x is a slide; one along y (the side's normal) is not
@@ -197,7 +197,7 @@ def test_the_depth_of_a_rest_is_averaged_without_the_robots_pixels():
 def test_the_averaged_view_keeps_an_outline_the_sensor_drops_at_edges():
     # a box's top 0.75 m away in front of a table at 0.8 m, 30 frames of the Kinect-like
     # noise: the pixels beside the 5 cm jump have no measurement in 70% of the frames
-    from stages.depth_noise import DepthNoiseParams, apply_depth_noise
+    from stages.sim.depth_noise import DepthNoiseParams, apply_depth_noise
 
     rng = np.random.default_rng(0)
     truth = np.full((200, 60), 0.8)
@@ -223,9 +223,9 @@ def test_a_segments_view_frames_are_spread_over_it():
 def rendered_view(mesh: trimesh.Trimesh, T_world_object: np.ndarray):
     """The depth image (120, 160) of ``mesh`` at ``T_world_object`` seen by a camera 0.5 m away
     and 45 deg above the table, as a RestView (its points and its visibility test)."""
-    from stages.camera import PinholeCamera
-    from stages.geometry import invert
-    from stages.registration import visible_in_depth
+    from stages.geometry.camera import PinholeCamera
+    from stages.geometry.transforms import invert
+    from stages.geometry.registration import visible_in_depth
 
     K, w, h = np.array([[300.0, 0, 80], [0, 300.0, 60], [0, 0, 1]]), 160, 120
     eye = np.array([0.35, 0.0, 0.35])
@@ -248,7 +248,7 @@ def rendered_view(mesh: trimesh.Trimesh, T_world_object: np.ndarray):
 
 
 def test_the_fit_counts_only_the_model_points_the_view_shows():
-    from stages.rest_registration import fit_rest_view
+    from stages.tracking.rest_registration import fit_rest_view
 
     # a roundish object (an ellipsoid with a block on one end) modelled all round, seen from
     # one side: without the visibility test most of the model has no match, and a perfect fit
@@ -274,9 +274,9 @@ def test_a_turned_start_finds_the_basin_the_predicted_pose_misses():
     # its first view): source = the model at the predicted pose, 5.9 deg off; target = the
     # rest's points near it and its averaged depth (a crop, in 0.1 mm); C_true = the correction
     # to the true pose (from the simulator)
-    from stages.camera import PinholeCamera
-    from stages.registration import one_openmp_thread, visible_in_depth
-    from stages.rest_registration import fit_rest_view, register_rest_view
+    from stages.geometry.camera import PinholeCamera
+    from stages.geometry.registration import one_openmp_thread, visible_in_depth
+    from stages.tracking.rest_registration import fit_rest_view, register_rest_view
 
     data = np.load(Path(__file__).parent / "data" / "cat_turned_basin.npz")
     depth = data["depth_dmm"].astype(float) / 1e4
@@ -302,9 +302,9 @@ def test_a_diverging_point_to_plane_step_is_redone_point_to_point():
     # view, so the model (mostly its first side) meets the target (mostly its far side).
     # source = the model at the predicted pose, target = the frame's points near it (world, m);
     # C_true = the correction that puts the model at its true pose (from the simulator)
-    from stages.geometry import rotation_angle
-    from stages.registration import icp, one_openmp_thread
-    from stages.rest_registration import guarded_icp
+    from stages.geometry.transforms import rotation_angle
+    from stages.geometry.registration import icp, one_openmp_thread
+    from stages.tracking.rest_registration import guarded_icp
 
     data = np.load(Path(__file__).parent / "data" / "cat_far_side.npz")
     source, target, C_true = data["source"].astype(float), data["target"].astype(float), data["C_true"]

@@ -3,8 +3,8 @@
 import numpy as np
 import pybullet as pb
 
-from stages.geometry import quat_to_matrix, rotation_angle
-from stages.object_models import ObjectSpec, prepare_object
+from stages.geometry.transforms import quat_to_matrix, rotation_angle
+from stages.sim.object_models import ObjectSpec, prepare_object
 
 
 def creep_at_rest(urdf, start_z: float, settle_s: float = 2.0, watch_s: float = 20.0, dt: float = 1 / 240):

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from stages.camera import PinholeCamera, look_at
-from stages.geometry import make_transform
-from stages.space_carving import carve_solid_core
+from stages.geometry.camera import PinholeCamera, look_at
+from stages.geometry.transforms import make_transform
+from stages.neural.space_carving import carve_solid_core
 
 HALF = np.array([0.06, 0.035, 0.025])  # the box's half extents, m; it rests on z = 0
 W, H = 320, 240
@@ -104,10 +104,10 @@ def test_the_solid_core_loss_is_the_mean_outside_depth_of_the_core_and_fills_it(
     """An object SDF that starts as a sphere of radius 5 cm against a solid core that reaches
     out to a 7 cm cube: the loss is the mean of max(d, 0) over the core's points (0 on the
     points inside the sphere), and minimising it grows the surface over the core."""
-    from stages.neural_fields import ObjectSDF
+    from stages.neural.fields import ObjectSDF
     from stages.reconstruct import ObjectFieldParams
-    from stages.reconstruction import solid_core_loss
-    from stages.space_carving import SolidCore
+    from stages.neural.training import solid_core_loss
+    from stages.neural.space_carving import SolidCore
 
     obj = ObjectSDF([-0.1] * 3, [0.1] * 3, ObjectFieldParams())
     core = SolidCore(np.array([-0.07] * 3), 0.01, np.ones((14, 14, 14), bool))

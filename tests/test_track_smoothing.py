@@ -1,11 +1,11 @@
-"""Smoothing of a pose track's moving frames (stages.track_smoothing)."""
+"""Smoothing of a pose track's moving frames (stages.tracking.smoothing)."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from stages.geometry import make_transform, matrix_to_quat, quat_to_matrix, rotation_angle, rotation_about_z
-from stages.track_smoothing import average_pose, smooth_motion_frames
+from stages.geometry.transforms import make_transform, matrix_to_quat, quat_to_matrix, rotation_angle, rotation_about_z
+from stages.tracking.smoothing import average_pose, smooth_motion_frames
 
 
 def _pose(yaw_deg: float, x: float) -> np.ndarray:

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from stages.geometry import make_transform, rotvec_to_matrix
+from stages.geometry.transforms import make_transform, rotvec_to_matrix
 from stages.robot.interface import MotionLimits, RobotError, Workspace, WorkspaceViolation
 from stages.robot.ur_rtde_arm import (
     RTDE_PORT,

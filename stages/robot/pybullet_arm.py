@@ -1,4 +1,4 @@
-"""The simulated UR5: the robot interface on top of a :class:`~stages.sim_world.SimWorld`.
+"""The simulated UR5: the robot interface on top of a :class:`~stages.sim.world.SimWorld`.
 
 Cartesian moves follow a straight line with a trapezoidal speed profile; at every physics
 step the line's next pose goes through inverse kinematics into position-controlled joint
@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from stages.geometry import pose_to_transform, rotation_angle, transform_to_pose
+from stages.geometry.transforms import pose_to_transform, rotation_angle, transform_to_pose
 from stages.robot.interface import MotionLimits, RobotArm, RobotError, Workspace
 
 _EFFORT = [150.0, 150.0, 150.0, 28.0, 28.0, 28.0]
@@ -198,6 +198,6 @@ def _trapezoid_progress(t: float, length: float, vmax: float, amax: float, d: tu
 
 
 def _slerp_matrix(R0: np.ndarray, R1: np.ndarray, s: float) -> np.ndarray:
-    from stages.geometry import matrix_to_rotvec, rotvec_to_matrix
+    from stages.geometry.transforms import matrix_to_rotvec, rotvec_to_matrix
 
     return R0 @ rotvec_to_matrix(matrix_to_rotvec(R0.T @ R1) * s)

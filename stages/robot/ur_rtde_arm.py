@@ -63,7 +63,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from stages.geometry import matrix_to_rotvec, rotvec_to_matrix
+from stages.geometry.transforms import matrix_to_rotvec, rotvec_to_matrix
 from stages.robot.interface import MotionLimits, RobotArm, RobotError, Workspace
 
 log = logging.getLogger(__name__)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stages.geometry import transform_to_pose
+from stages.geometry.transforms import transform_to_pose
 
 
 def write_pose_tracks(out: Path, tracks: dict[int, list[np.ndarray]], stamps_ns, note: str) -> None:

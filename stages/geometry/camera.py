@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stages.geometry import invert
+from stages.geometry.transforms import invert
 
 # OpenCV camera axes expressed in the OpenGL camera frame (y up, z backward) and back.
 _CV_TO_GL = np.diag([1.0, -1.0, -1.0, 1.0])

@@ -10,7 +10,7 @@ positions by their weighted mean, rotations by the normalised weighted mean of t
 quaternions (signs aligned to the frame's own), a close approximation of the rotation
 average for the few degrees a window spans.
 Rest frames (runs of at least ``min_rest_frames`` kept frames at one pose, registered by
-``stages.rest_registration``) are left as they are; they take part in the averages of the
+``stages.tracking.rest_registration``) are left as they are; they take part in the averages of the
 moving frames next to them.
 
 Units: metres; transforms (4, 4) T_world_object.
@@ -20,8 +20,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from stages.geometry import matrix_to_quat, quat_to_matrix
-from stages.rest_registration import rest_segments
+from stages.geometry.transforms import matrix_to_quat, quat_to_matrix
+from stages.tracking.rest_registration import rest_segments
 
 
 def average_pose(T: np.ndarray, reference: int = 0, weights: np.ndarray | None = None) -> np.ndarray:

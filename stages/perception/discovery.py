@@ -12,10 +12,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from stages.camera import PinholeCamera
-from stages.geometry import rotation_angle, transform_points
-from stages.optical_flow import FlowParams, dis_flow
-from stages.registration import icp, ransac_rigid, scene_flow_correspondences
+from stages.geometry.camera import PinholeCamera
+from stages.geometry.transforms import rotation_angle, transform_points
+from stages.perception.optical_flow import FlowParams, dis_flow
+from stages.geometry.registration import icp, ransac_rigid, scene_flow_correspondences
 
 
 @dataclass

@@ -60,7 +60,7 @@ from mcap_ros2 import __version__ as _MCAP_ROS2_VERSION
 from mcap_ros2._dynamic import serialize_dynamic
 from mcap_ros2.decoder import DecoderFactory
 
-from stages.geometry import matrix_to_quat, quat_to_matrix
+from stages.geometry.transforms import matrix_to_quat, quat_to_matrix
 
 # --------------------------------------------------------------------------------------------
 # Topics, frames and message definitions

@@ -15,7 +15,7 @@ from typing import Literal
 
 import numpy as np
 
-from stages.geometry import make_transform
+from stages.geometry.transforms import make_transform
 
 
 @dataclass

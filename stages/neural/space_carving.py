@@ -65,7 +65,7 @@ def carve_solid_core(depth: np.ndarray, object_mask: np.ndarray, camera, T_world
     """The solid core of one object (see the module docstring).
 
     depth (F, H, W) m along the camera z (0 = none); object_mask (F, H, W) bool, the object's
-    pixels; camera a ``stages.camera.PinholeCamera`` at T_world_cam (4, 4); T_world_object
+    pixels; camera a ``stages.geometry.camera.PinholeCamera`` at T_world_cam (4, 4); T_world_object
     (F, 4, 4) the object's pose in each frame; lo, hi (3,) its box in its frame; plane =
     (unit normal (3,), offset) of the support plane n.x + offset = 0, n pointing up. A voxel
     counts as seen empty in a frame when its camera depth is at least ``free_margin_m`` in
@@ -74,7 +74,7 @@ def carve_solid_core(depth: np.ndarray, object_mask: np.ndarray, camera, T_world
     """
     from scipy import ndimage
 
-    from stages.geometry import invert, transform_points
+    from stages.geometry.transforms import invert, transform_points
 
     X, shape = voxel_centres(lo, hi, voxel_m)
     up = np.asarray(plane[0], dtype=np.float64)

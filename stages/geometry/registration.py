@@ -7,8 +7,8 @@ from contextlib import contextmanager
 
 import numpy as np
 
-from stages.camera import PinholeCamera
-from stages.geometry import make_transform
+from stages.geometry.camera import PinholeCamera
+from stages.geometry.transforms import make_transform
 
 
 def kabsch(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:

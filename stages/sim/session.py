@@ -10,7 +10,7 @@ from typing import Iterator
 import numpy as np
 
 from stages.robot.interface import MotionLimits, Workspace
-from stages.sim_world import SceneParams, SimWorld
+from stages.sim.world import SceneParams, SimWorld
 
 #: simulated time zero of every recording (a fixed epoch keeps recordings reproducible)
 EPOCH_NS = 1_700_000_000_000_000_000
@@ -19,7 +19,7 @@ EPOCH_NS = 1_700_000_000_000_000_000
 def robot_base_in_world(params: SceneParams) -> np.ndarray:
     """``T_world_base``: the UR controller's base frame (the frame of robot-interface poses,
     URDF link ``base``) in the world. The URDF's ``base_link`` sits at ``robot.base_xyz``."""
-    from stages.geometry import make_transform, rotation_about_z
+    from stages.geometry.transforms import make_transform, rotation_about_z
     from stages.robot.ur5_model import T_BASELINK_BASE_YAW
 
     return make_transform(rotation_about_z(T_BASELINK_BASE_YAW), params.robot.base_xyz)

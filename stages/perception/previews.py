@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from stages.camera import PinholeCamera
-from stages.geometry import transform_points
+from stages.geometry.camera import PinholeCamera
+from stages.geometry.transforms import transform_points
 
 _COLOURS = [(230, 25, 75), (60, 180, 75), (0, 130, 200), (245, 130, 48), (145, 30, 180), (70, 240, 240), (240, 50, 230)]
 

@@ -14,9 +14,9 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from stages.neural_fields import BackgroundField, ObjectSDF
-from stages.se3 import se3_exp
-from stages.volume_rendering import composite, ray_box_intersection, stratified_samples
+from stages.neural.fields import BackgroundField, ObjectSDF
+from stages.neural.se3 import se3_exp
+from stages.neural.renderers import composite, ray_box_intersection, stratified_samples
 
 
 class DecomposedScene(nn.Module):

@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from stages.decomposed_scene import DecomposedScene
-from stages.neural_fields import BackgroundField, GridEncoding, ObjectSDF
-from stages.ray_sampling import RaySampler
+from stages.neural.scene import DecomposedScene
+from stages.neural.fields import BackgroundField, GridEncoding, ObjectSDF
+from stages.neural.samplers import RaySampler
 
 
 def pick_device(name: str) -> torch.device:
@@ -246,7 +246,7 @@ def rest_frame_labels(labels: np.ndarray, robot: np.ndarray, depth: np.ndarray, 
 
     labels (F, H, W) uint8 (object k = k + 1), robot (F, H, W) bool, depth (F, H, W) metres
     (0 = none) -> (F, H, W) uint8."""
-    from stages.masks import touches_image_border
+    from stages.perception.motion_masks import touches_image_border
 
     out = labels.copy()
     F_, H, W = labels.shape
@@ -298,7 +298,7 @@ def completed_rest_labels(labels: np.ndarray, objects: list[int], region: np.nda
     import cv2
     from scipy.ndimage import distance_transform_edt
 
-    from stages.masks import complete_with_regions
+    from stages.perception.motion_masks import complete_with_regions
 
     near_robot = robot
     if robot.any() and robot_margin_px > 0:
@@ -340,8 +340,8 @@ class MaskGeometry:
 
     def _world_points(self, mask: np.ndarray, depth: np.ndarray):
         """World points (N, 3) of the pixels of ``mask`` with depth, and their (u, v) (N, 2)."""
-        from stages.camera import PinholeCamera
-        from stages.geometry import transform_points
+        from stages.geometry.camera import PinholeCamera
+        from stages.geometry.transforms import transform_points
 
         cam, uv = PinholeCamera(self.K, mask.shape[1], mask.shape[0]).backproject(depth, mask)
         return transform_points(self.T_world_cam, cam), uv
@@ -349,7 +349,7 @@ class MaskGeometry:
     def inside_box(self, k: int, i: int, mask: np.ndarray, depth: np.ndarray) -> np.ndarray:
         """(H, W) the pixels of ``mask`` whose points (depth of frame i) lie in object k's box;
         pixels without depth are kept."""
-        from stages.geometry import invert, transform_points
+        from stages.geometry.transforms import invert, transform_points
 
         x, uv = self._world_points(mask, depth)
         xo = transform_points(invert(self.T_world_object[k][i]), x)
@@ -365,8 +365,8 @@ class MaskGeometry:
         point per pixel, gaps of one pixel closed."""
         from scipy import ndimage
 
-        from stages.camera import PinholeCamera
-        from stages.geometry import invert, transform_points
+        from stages.geometry.camera import PinholeCamera
+        from stages.geometry.transforms import invert, transform_points
 
         H, W = mask.shape
         x, _ = self._world_points(mask, depth)
@@ -549,10 +549,10 @@ def solid_core_loss(obj, core, points: torch.Tensor) -> torch.Tensor:
 
 def carve_solid_cores(data: TrainingData, T_init: np.ndarray, boxes: list, plane: tuple[np.ndarray, float], p,
                       progress) -> list:
-    """Each object's solid core (stages.space_carving) from the training depth and labels
+    """Each object's solid core (stages.neural.space_carving) from the training depth and labels
     (object i = label i + 1) and its initial poses T_init (K, F, 4, 4); ``p`` SolidCoreParams."""
-    from stages.camera import PinholeCamera
-    from stages.space_carving import carve_solid_core
+    from stages.geometry.camera import PinholeCamera
+    from stages.neural.space_carving import carve_solid_core
 
     depth, labels = data.depth.numpy(), data.labels.numpy()
     camera = PinholeCamera(data.K, depth.shape[2], depth.shape[1])
@@ -587,7 +587,7 @@ def surface_loss(scene: DecomposedScene, batch: dict, truncation_m: float) -> to
 
 def train(scene: DecomposedScene, data: TrainingData, p, device, progress, log) -> dict:
     """The stage-wise optimisation. Returns the loss history {term: [per iteration]}."""
-    from stages.ray_sampling import MODES
+    from stages.neural.samplers import MODES
 
     if p.sampling not in ("foreground", "uniform"):
         raise ValueError(f"reconstruct.sampling must be 'foreground' or 'uniform', got {p.sampling!r} (modes: {MODES})")
@@ -717,7 +717,7 @@ def load_scene(checkpoints: Path, device: str | torch.device = "cpu") -> tuple[D
 def refined_poses(scene: DecomposedScene, kept: list[int], n_frames: int) -> np.ndarray:
     """(K, n_frames, 4, 4) T_world_object for every recorded frame: a dropped frame (no object
     moved) takes the pose of the last kept frame before it."""
-    from stages.pose_tracks import last_kept_index
+    from stages.tracking.pose_tracks import last_kept_index
 
     with torch.no_grad():
         T = scene.object_poses().cpu().double().numpy()
@@ -862,8 +862,8 @@ def render_masks(scene, data: TrainingData, object_ids, p, device, out: Path, ar
     """Rendered label PNGs (0 = none, id + 1 = object id) for every ``mask_frame_stride``-th kept frame."""
     import imageio.v3 as iio
     from stages.reconstruct import SampleCounts
-    from stages.neural_fields import fixed_beta
-    from stages.robot_masks import load_arm_depth
+    from stages.neural.fields import fixed_beta
+    from stages.robot.arm_masks import load_arm_depth
 
     out.mkdir(parents=True, exist_ok=True)
     counts = SampleCounts(background=0, near_depth=0, object=p.mask_samples)

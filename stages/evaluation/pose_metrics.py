@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from stages.geometry import invert, rotation_angle
+from stages.geometry.transforms import invert, rotation_angle
 
 
 def relative_pose_errors(T_est: list[np.ndarray], T_gt: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:

@@ -38,3 +38,10 @@ def dis_flow(rgb_a: np.ndarray, rgb_b: np.ndarray, params: FlowParams | None = N
     a = cv2.cvtColor(np.ascontiguousarray(rgb_a), cv2.COLOR_RGB2GRAY)
     b = cv2.cvtColor(np.ascontiguousarray(rgb_b), cv2.COLOR_RGB2GRAY)
     return dis.calc(a, b, None).astype(np.float32)
+
+
+def load_flow(folder, index: int):
+    """Flow (H, W, 2) float32 from frame ``index`` to ``index + 1`` as the ``flow`` stage stores it
+    (``folder/<index:06d>.npz``, float16 on disk)."""
+    with np.load(folder / f"{index:06d}.npz") as data:
+        return data["flow"].astype(np.float32)

@@ -10,14 +10,14 @@ from pathlib import Path
 
 import numpy as np
 
-from stages.camera import PinholeCamera
-from stages.depth_noise import depth_to_millimetres
-from stages.discovery import Plane, Proposal, ProposalParams, TrackFrame, track_proposal
-from stages.geometry import make_transform, rotation_about_z, yaw_of
-from stages.poking_policy import (PokingParams, candidate_pokes, check_path_clear, inside_region, moved_box_in_view,
+from stages.geometry.camera import PinholeCamera
+from stages.sim.depth_noise import depth_to_millimetres
+from stages.perception.discovery import Plane, Proposal, ProposalParams, TrackFrame, track_proposal
+from stages.geometry.transforms import make_transform, rotation_about_z, yaw_of
+from stages.poking.policy import (PokingParams, candidate_pokes, check_path_clear, inside_region, moved_box_in_view,
                                   obstacle_boxes, poke_start_end, poking_order)
 from stages.robot.interface import RobotError
-from stages.sim_world import Observation, SceneParams
+from stages.sim.world import Observation, SceneParams
 
 TOOL_DOWN = np.diag([1.0, -1.0, -1.0])  # tool z axis pointing at the table
 ROBOT_LABEL = 255
@@ -122,8 +122,8 @@ def _tool_pose(xyz: np.ndarray) -> np.ndarray:
 
 
 def run_poking(ctx) -> None:
-    from stages.recording import RecordingWriter
-    from stages.sim_session import open_session
+    from stages.recording.mcap_io import RecordingWriter
+    from stages.sim.session import open_session
 
     scene: SceneParams = ctx.params.scene
     pp: ProposalParams = ctx.params.proposals
@@ -143,7 +143,7 @@ def run_poking(ctx) -> None:
         labels[world.robot_id] = ROBOT_LABEL
         rec = PokeRecorder(session, writer, scene.camera.fps, scene.robot.joint_state_rate_hz, gt_dir, labels)
         world.on_tick.append(rec.tick)
-        from stages.sim_session import robot_base_in_world
+        from stages.sim.session import robot_base_in_world
 
         T_world_base = robot_base_in_world(scene)
         writer.write_static_transforms(session.stamp_ns(), [
@@ -259,7 +259,7 @@ def run_poking(ctx) -> None:
         bar.close()
         rec_frames = rec.frames
         contacts = dict(rec.contact_steps)
-        from stages.previews import draw_proposals
+        from stages.perception.previews import draw_proposals
 
         import imageio.v3 as iio
 
@@ -306,7 +306,7 @@ def _save_poke_preview(path: Path, rgb, boxes: list[Proposal], camera, T_world_c
     """The frame after a poke with the box before (id) and after (id + 1 colour), and the poke."""
     import imageio.v3 as iio
 
-    from stages.previews import draw_proposals
+    from stages.perception.previews import draw_proposals
 
     path.parent.mkdir(parents=True, exist_ok=True)
     shown = [Proposal(boxes[0].id, boxes[0].points, boxes[0].corners, boxes[0].height_m),
@@ -352,7 +352,7 @@ def _check_poke(arm, st: ProposalState, states: dict[int, ProposalState], s3, e3
                                     st.proposal.height_m, camera, T_world_cam, poking.keep_in_view_margin_px)
         if not ok:
             return False, why
-    from stages.sim_session import robot_base_in_world
+    from stages.sim.session import robot_base_in_world
 
     T_base_world = np.linalg.inv(robot_base_in_world(scene))
     lift = poking.approach_height_m - poking.tool_height_m

@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from stages.discovery import TrackParams
+from stages.perception.discovery import TrackParams
 
 
 @dataclass

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
-from stages.camera import PinholeCamera, gl_view_matrix, linearize_gl_depth
-from stages.geometry import transform_to_pose
+from stages.geometry.camera import PinholeCamera, gl_view_matrix, linearize_gl_depth
+from stages.geometry.transforms import transform_to_pose
 
 
 class RobotRenderer:

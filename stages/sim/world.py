@@ -15,10 +15,10 @@ from typing import Callable, Literal
 
 import numpy as np
 
-from stages.camera import PinholeCamera, gl_view_matrix, linearize_gl_depth
-from stages.depth_noise import DepthNoiseParams, apply_depth_noise
-from stages.geometry import pose_to_transform, transform_to_pose
-from stages.object_models import ObjectSpec, procedural_texture
+from stages.geometry.camera import PinholeCamera, gl_view_matrix, linearize_gl_depth
+from stages.sim.depth_noise import DepthNoiseParams, apply_depth_noise
+from stages.geometry.transforms import pose_to_transform, transform_to_pose
+from stages.sim.object_models import ObjectSpec, procedural_texture
 from stages.robot.ur5_model import UR5_URDF, PusherParams
 
 

@@ -44,9 +44,9 @@ from typing import Callable
 
 import numpy as np
 
-from stages.geometry import (invert, matrix_to_quat, matrix_to_rotvec, quat_to_matrix, rotation_angle, rotvec_to_matrix,
+from stages.geometry.transforms import (invert, matrix_to_quat, matrix_to_rotvec, quat_to_matrix, rotation_angle, rotvec_to_matrix,
                              transform_points)
-from stages.registration import icp, translation_constraint, voxel_merge
+from stages.geometry.registration import icp, translation_constraint, voxel_merge
 
 
 @dataclass

@@ -1,0 +1,1 @@
+"""Metrics as in the paper's official code: pose errors, mesh quality, masks."""

@@ -1,0 +1,1 @@
+"""Geometry: rigid transforms, the pinhole camera, rigid registration."""

@@ -1,0 +1,1 @@
+"""From a trained SDF to a clean coloured mesh."""

@@ -1,0 +1,1 @@
+"""The simulated world in pybullet: table, objects, camera, depth noise, sessions."""

@@ -1,0 +1,1 @@
+"""Per-frame object pose tracks: on-disk format, rest re-registration, smoothing."""
