@@ -19,6 +19,7 @@ from typing import Any, Iterable, Mapping
 import yaml
 
 from pipeline.errors import ConfigError, DagError
+from pipeline.params import range_of
 
 
 # ----------------------------------------------------------------------------- loading
@@ -256,6 +257,20 @@ class _Validator:
                 self.namespace(data.get(name), node, path + ".", out)
             else:
                 out[path] = self.dataclass(data.get(name), node, path)
+                if out[path] is not None:
+                    self.ranges(out[path], path)
+
+    def ranges(self, obj: Any, path: str) -> None:
+        """Check every field of ``obj`` (set or default, nested too) against its declared range."""
+        for f in dataclasses.fields(obj):
+            fpath = f"{path}.{f.name}"
+            value = getattr(obj, f.name)
+            if dataclasses.is_dataclass(value):
+                self.ranges(value, fpath)
+                continue
+            problem = range_of(f).problem(value)
+            if problem:
+                self.errors.append(f"config key '{fpath}' = {value!r} at {self.where(fpath)} is out of range: {problem}")
 
     def dataclass(self, data: Any, cls: type, path: str) -> Any:
         if data is None:
