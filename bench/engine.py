@@ -75,7 +75,9 @@ STAGE = Stage(name="{name}", run=run, inputs={inputs}, params={{"{name}": Params
 
 def make_project(root: Path, mb_per_stage: float) -> None:
     (root / "bench_stages").mkdir(parents=True)
-    (root / "pyproject.toml").write_text('[tool.poke]\nstages = "bench_stages"\nstore = "artifacts"\nbase_config = "base.yaml"\n')
+    (root / "pyproject.toml").write_text(
+        '[tool.poke]\nstages = "bench_stages"\nstore = "artifacts"\nbase_config = "base.yaml"\n'
+    )
     (root / "bench_stages" / "__init__.py").write_text("")
     (root / "bench_stages" / "payload.py").write_text(textwrap.dedent(PAYLOAD))
     for name, ups in EDGES.items():
@@ -97,7 +99,8 @@ def poke(root: Path, *args: str) -> tuple[float, subprocess.CompletedProcess]:
 
 
 def ran_stages(proc: subprocess.CompletedProcess) -> list[str]:
-    return [l.split()[0] for l in proc.stdout.splitlines() if len(l.split()) >= 3 and l.split()[2] == "ran"]
+    rows = [line.split() for line in proc.stdout.splitlines()]
+    return [row[0] for row in rows if len(row) >= 3 and row[2] == "ran"]
 
 
 def descendants(stage: str) -> set[str]:
@@ -160,10 +163,12 @@ def main() -> int:
     print(f"engine benchmark on {figures['machine']}")
     print(f"  store                     {figures['store_gb']:.2f} GB in {len(EDGES)} stages")
     print(f"  cold run                  {cold:8.2f} s")
-    print(f"  no-op run (median of {args.noop_repeats})   {figures['noop_run_s_median']:8.3f} s   (max {figures['noop_run_s_max']:.3f} s; target <= 0.5 s)")
+    print(f"  no-op run (median of {args.noop_repeats})   {figures['noop_run_s_median']:8.3f} s   "
+          f"(max {figures['noop_run_s_max']:.3f} s; target <= 0.5 s)")
     print(f"  status (dry run)          {status_s:8.3f} s")
     print(f"  change {CHANGED}.seed, rerun    {change_s:8.2f} s   ran: {', '.join(sorted(rerun))}")
-    print(f"  expected                            {', '.join(sorted(expected))}   -> {'exact' if exact else 'MISMATCH'}")
+    verdict = "exact" if exact else "MISMATCH"
+    print(f"  expected                            {', '.join(sorted(expected))}   -> {verdict}")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(figures, indent=2) + "\n")

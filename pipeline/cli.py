@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -13,15 +14,45 @@ from pipeline.errors import PipelineError
 _STATUS_WORD = {"up-to-date": "up-to-date", "restore": "cached", "will run": "will run", "blocked": "blocked"}
 
 
+_SHOW_HELP = """\
+Without -c/-s/--base: the version STAGE@VERSION or STAGE@TAG names, or, with no @, the
+latest (the one the latest run used; the newest if no run used one).
+
+With -c/-s/--base (the same as 'poke run' takes, no @VERSION then): the version that config
+gives, the one 'poke run STAGE' with those options would restore, found by the version key the
+run would compute (its upstream resolve the same way). Nothing runs. If the stage was never run
+with that config, poke says so, with the command that computes it, and exits 1.
+
+  poke show evaluate -c configs/ablations/no_sparsity.yaml --path
+"""
+
+_VERSIONS_HELP = """\
+Without -c/-s/--base: every committed version of STAGE, oldest first.
+
+With -c/-s/--base (the same as 'poke run' takes): only the versions that config gives (those with
+the version key 'poke run STAGE' would compute for it; more than one after 'poke run --force').
+Nothing runs. If the stage was never run with that config, poke says so and exits 1.
+"""
+
+
+def _config_args(parser: argparse.ArgumentParser, what: str) -> None:
+    """-c/-s/--base, the config options ``poke run`` takes; ``what`` says what they pick."""
+    parser.add_argument("--base", type=Path,
+                        help="base config (default: [tool.poke] base_config, configs/default.yaml)")
+    parser.add_argument("-c", "--config", action="append", default=[], metavar="FILE",
+                        help=f"config variant layered on the base (repeatable){what}")
+    parser.add_argument("-s", "--set", action="append", default=[], metavar="KEY=VALUE",
+                        help=f"override one param (repeatable){what}")
+
+
 def _parser() -> argparse.ArgumentParser:
     common = argparse.ArgumentParser(add_help=False)
-    common.add_argument("--project", type=Path, help="project folder (default: nearest with [tool.poke] in pyproject.toml)")
+    common.add_argument("--project", type=Path,
+                        help="project folder (default: nearest with [tool.poke] in pyproject.toml)")
     common.add_argument("--store", type=Path, help="artifact store (default: the project's, usually artifacts/)")
 
     cfg = argparse.ArgumentParser(add_help=False)
-    cfg.add_argument("--base", type=Path, help="base config (default: [tool.poke] base_config, configs/default.yaml)")
-    cfg.add_argument("-c", "--config", action="append", default=[], metavar="FILE", help="config variant layered on the base (repeatable)")
-    cfg.add_argument("-s", "--set", action="append", default=[], metavar="KEY=VALUE", help="override one param (repeatable)")
+    _config_args(cfg, "")
 
     p = argparse.ArgumentParser(prog="poke", description="Run and inspect the cached stage DAG.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -29,10 +60,12 @@ def _parser() -> argparse.ArgumentParser:
     r = sub.add_parser("run", parents=[common, cfg], help="bring stages up to date (runs stale upstream stages too)")
     r.add_argument("targets", nargs="*", help="stages to bring up to date (default: every sink of the DAG)")
     r.add_argument("--only", action="store_true", help="run just the targets; their upstream must be up to date")
-    r.add_argument("--force", action="store_true", help="rerun the targets even if cached (both versions are kept)")
+    r.add_argument("--force", action="store_true",
+                   help="rerun the targets even if cached (both versions are kept)")
     r.add_argument("--force-all", action="store_true", help="rerun every stage on the way, cached or not")
     r.add_argument("-j", "--jobs", type=int, default=1, help="run up to N independent stages at once")
-    r.add_argument("--lock-timeout", type=float, default=600.0, metavar="S", help="seconds to wait for a lock held by another run")
+    r.add_argument("--lock-timeout", type=float, default=600.0, metavar="S",
+                   help="seconds to wait for a lock held by another run")
     r.add_argument("-v", "--verbose", action="store_true", help="echo stage output and info logs to the terminal")
 
     s = sub.add_parser("status", parents=[common, cfg], help="dry run: what would run, and why")
@@ -40,13 +73,18 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--only", action="store_true")
     s.add_argument("--force", action="store_true")
 
-    v = sub.add_parser("versions", parents=[common], help="list a stage's versions")
-    v.add_argument("stage")
+    lookup = "; picks the version this config gives"
+    v = sub.add_parser("versions", parents=[common], help="list a stage's versions (or those a config gives)",
+                       description=_VERSIONS_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
+    v.add_argument("stage", metavar="STAGE")
+    _config_args(v, lookup)
 
-    sh = sub.add_parser("show", parents=[common], help="a version's manifest, metrics and path")
+    sh = sub.add_parser("show", parents=[common], help="a version's manifest, metrics and path (or a config's version)",
+                        description=_SHOW_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
     sh.add_argument("spec", metavar="STAGE[@VERSION|@TAG]")
     sh.add_argument("--json", action="store_true")
     sh.add_argument("--path", action="store_true", help="print only the version's folder")
+    _config_args(sh, lookup)
 
     t = sub.add_parser("tag", parents=[common], help="name a version (poke tag reconstruct@ab12 full)")
     t.add_argument("spec", metavar="STAGE[@VERSION]")
@@ -56,9 +94,10 @@ def _parser() -> argparse.ArgumentParser:
     c = sub.add_parser("compare", parents=[common], help="params that differ and metrics with deltas")
     c.add_argument("specs", nargs="+", metavar="STAGE@VERSION")
     c.add_argument("--metrics-of", metavar="STAGE", help="take metrics from this downstream stage")
-    c.add_argument("--metric", action="append", default=[], metavar="GLOB", help="keep only metrics matching (repeatable)")
+    c.add_argument("--metric", action="append", default=[], metavar="GLOB",
+                   help="keep only metrics matching (repeatable)")
     fmt = c.add_mutually_exclusive_group()
-    fmt.add_argument("--md", action="store_true", help="Markdown table")
+    fmt.add_argument("--md", dest="markdown", action="store_true", help="Markdown table")
     fmt.add_argument("--csv", action="store_true", help="CSV (deltas in their own columns)")
     c.add_argument("-o", "--output", type=Path, help="also write the table to this file")
 
@@ -69,7 +108,10 @@ def _parser() -> argparse.ArgumentParser:
     g = sub.add_parser("gc", parents=[common], help="drop untagged versions the latest runs do not use")
     g.add_argument("--dry-run", action="store_true", help="only list what would be dropped")
 
-    cf = sub.add_parser("config", parents=[common, cfg], help="the validated params and where each was set")
+    cf = sub.add_parser("config", parents=[common, cfg], help="the validated params and where each was set",
+                       description="Print every param with where it was set. The config is validated first: an "
+                                   "unknown key, a value of the wrong type or outside its declared range is an "
+                                   "error naming the key, the value, where it was set and the valid range.")
     cf.add_argument("--json", action="store_true")
     return p
 
@@ -129,7 +171,8 @@ def _cmd_run(args, project, store, command) -> int:
             command=command,
         )
     ran = summary.ran()
-    print(f"done in {time.monotonic() - t0:.2f} s: {len(ran)} ran, {len(summary.order) - len(ran)} up to date or cached")
+    rest = len(summary.order) - len(ran)
+    print(f"done in {time.monotonic() - t0:.2f} s: {len(ran)} ran, {rest} up to date or cached")
     return 0
 
 
@@ -151,8 +194,49 @@ def _split_spec(spec: str) -> tuple[str, str | None]:
     return stage, version or None
 
 
+def _config_given(args: argparse.Namespace) -> bool:
+    return bool(args.config or args.set or args.base)
+
+
+def _config_versions(args: argparse.Namespace, project, store, stage: str):
+    """The stage's versions the config of ``-c/-s/--base`` gives (PipelineError if none)."""
+    _, sched = _scheduler(args, project, store)
+    found = sched.lookup(stage)
+    if found.versions:
+        return found
+    config = " + ".join(sched.config.sources) or "defaults only"
+    if found.missing_upstream:
+        why = f"its upstream {', '.join(found.missing_upstream)} has no version for it either"
+    elif found.reason == "never run":
+        why = "it has no version at all"
+    else:
+        why = f"against its latest version, {found.reason}"
+    raise PipelineError(
+        f"stage '{stage}' was never run with this config ({config}): {why}\n"
+        f"  to compute it: {_run_command(args, stage)}"
+    )
+
+
+def _run_command(args: argparse.Namespace, stage: str) -> str:
+    """The ``poke run`` command line for ``stage`` with the same project, store and config."""
+    words = ["poke", "run", stage]
+    for flag, value in (("--project", args.project), ("--store", args.store), ("--base", args.base)):
+        if value:
+            words += [flag, str(value)]
+    for f in args.config:
+        words += ["-c", str(f)]
+    for o in args.set:
+        words += ["-s", o]
+    return shlex.join(words)
+
+
 def _cmd_versions(args, project, store, command) -> int:
-    ids = store.version_ids(args.stage)
+    if _config_given(args):
+        found = _config_versions(args, project, store, args.stage)
+        print(f"# versions of '{args.stage}' with this config's key {found.key[:12]}")
+        ids = found.versions
+    else:
+        ids = store.version_ids(args.stage)
     if not ids:
         print(f"stage '{args.stage}' has no committed version in {store.root}")
         return 0
@@ -165,7 +249,8 @@ def _cmd_versions(args, project, store, command) -> int:
         m = store.manifest(args.stage, v)
         when = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(m.get("finished", 0)))
         mark = "*" if v == latest else " "
-        print(f"{mark} {v:<15} {when:<19} {m.get('duration_s', 0):>8.2f}s {_size(m.get('bytes', 0)):>9}  {', '.join(tags.get(v, []))}")
+        size = _size(m.get("bytes", 0))
+        print(f"{mark} {v:<15} {when:<19} {m.get('duration_s', 0):>8.2f}s {size:>9}  {', '.join(tags.get(v, []))}")
     print("(* = used by the latest run)")
     return 0
 
@@ -180,20 +265,30 @@ def _size(n: float) -> str:
 
 def _cmd_show(args, project, store, command) -> int:
     stage, spec = _split_spec(args.spec)
-    version = store.resolve(stage, spec)
+    if _config_given(args):
+        if spec is not None:
+            raise PipelineError(
+                f"'poke show {args.spec}' names a version and -c/-s/--base pick one: give one or the other"
+            )
+        found = _config_versions(args, project, store, stage)
+        version = store.find_by_key(stage, found.key)
+    else:
+        version = store.resolve(stage, spec)
     m = store.manifest(stage, version)
     path = store.version_dir(stage, version)
     if args.path:
         print(path)
         return 0
     if args.json:
-        print(json.dumps({"path": str(path), "tags": [t for t, v in store.tags(stage).items() if v == version], **m}, indent=2))
+        tags = [t for t, v in store.tags(stage).items() if v == version]
+        print(json.dumps({"path": str(path), "tags": tags, **m}, indent=2))
         return 0
     when = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(m.get("finished", 0)))
     print(f"{stage}@{version}")
     print(f"  path      {path}")
     print(f"  key       {m['key']}")
-    print(f"  finished  {when} on {m.get('host')} in {m.get('duration_s', 0):.2f} s{'  (forced)' if m.get('forced') else ''}")
+    forced = "  (forced)" if m.get("forced") else ""
+    print(f"  finished  {when} on {m.get('host')} in {m.get('duration_s', 0):.2f} s{forced}")
     print(f"  log       {path / m.get('log', 'log.txt')}")
     tags = [t for t, v in store.tags(stage).items() if v == version]
     if tags:
@@ -235,7 +330,7 @@ def _cmd_compare(args, project, store, command) -> int:
         stage, v = _split_spec(spec)
         pairs.append((stage, store.resolve(stage, v)))
     table = compare(store, pairs, args.metrics_of, args.metric, csv_deltas=args.csv)
-    text = table.markdown() if args.md else table.csv() if args.csv else table.text()
+    text = table.markdown() if args.markdown else table.csv() if args.csv else table.text()
     print(text)
     if args.output:
         args.output.parent.mkdir(parents=True, exist_ok=True)

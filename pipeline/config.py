@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import math
 import types
 import typing
 from dataclasses import dataclass, field
@@ -19,7 +20,7 @@ from typing import Any, Iterable, Mapping
 import yaml
 
 from pipeline.errors import ConfigError, DagError
-from pipeline.params import range_of
+from pipeline.params import Range, range_of
 
 
 # ----------------------------------------------------------------------------- loading
@@ -53,19 +54,29 @@ def load_yaml_file(path: Path, display: str | None = None) -> RawConfig:
     return RawConfig(data, origins, [display])
 
 
-def _record_origins(node: yaml.Node, prefix: str, display: str, origins: dict[str, str]) -> None:
+def _record_origins(node: yaml.Node, path: str, display: str, origins: dict[str, str]) -> None:
+    """Record the ``file:line`` of every key and list item below ``node``, the value at ``path``.
+
+    Keys are dotted (``scene.camera.width``), list items indexed (``scene.objects[1].scale``).
+    """
+    if isinstance(node, yaml.SequenceNode):
+        for i, item in enumerate(node.value):
+            item_path = f"{path}[{i}]"
+            origins[item_path] = f"{display}:{item.start_mark.line + 1}"
+            _record_origins(item, item_path, display, origins)
+        return
     if not isinstance(node, yaml.MappingNode):
         return
     seen: set[str] = set()
     for key_node, value_node in node.value:
         key = str(key_node.value)
-        path = f"{prefix}{key}"
+        child = f"{path}.{key}" if path else key
         where = f"{display}:{key_node.start_mark.line + 1}"
         if key in seen:
-            raise ConfigError(f"duplicate config key '{path}' at {where}")
+            raise ConfigError(f"duplicate config key '{child}' at {where}")
         seen.add(key)
-        origins[path] = where
-        _record_origins(value_node, path + ".", display, origins)
+        origins[child] = where
+        _record_origins(value_node, child, display, origins)
 
 
 def merge(base: RawConfig, over: RawConfig) -> RawConfig:
@@ -83,12 +94,17 @@ def _merge_into(dst: dict, src: Mapping, prefix: str, origins: dict, src_origins
             origins[path] = src_origins.get(path, origins.get(path, "?"))
             _merge_into(dst[key], value, path + ".", origins, src_origins)
             continue
-        for stale in [p for p in origins if p.startswith(path + ".")]:
+        for stale in [p for p in origins if _below(p, path)]:
             del origins[stale]
         dst[key] = _deep_copy(value)
         for p, where in src_origins.items():
-            if p == path or p.startswith(path + "."):
+            if p == path or _below(p, path):
                 origins[p] = where
+
+
+def _below(path: str, parent: str) -> bool:
+    """Whether dotted ``path`` lies inside ``parent`` (a key or an item of it)."""
+    return path.startswith((parent + ".", parent + "["))
 
 
 def _deep_copy(value: Any) -> Any:
@@ -120,7 +136,17 @@ def parse_override(text: str) -> RawConfig:
             cursor[part] = value
         else:
             cursor = cursor.setdefault(part, {})
+    _record_value_origins(value, key, where, origins)
     return RawConfig(data, origins, [where])
+
+
+def _record_value_origins(value: Any, path: str, where: str, origins: dict[str, str]) -> None:
+    """Every key and list item inside an override's value was set by that override."""
+    children = value.items() if isinstance(value, dict) else enumerate(value) if isinstance(value, list) else ()
+    for k, v in children:
+        child = f"{path}[{k}]" if isinstance(value, list) else f"{path}.{k}"
+        origins[child] = where
+        _record_value_origins(v, child, where, origins)
 
 
 def load_layers(files: Iterable[tuple[Path, str]], overrides: Iterable[str] = ()) -> RawConfig:
@@ -153,7 +179,9 @@ def build_schema(declared: Iterable[tuple[str, str, type]]) -> dict[str, Any]:
     for a in paths:
         for b in paths:
             if b.startswith(a + "."):
-                raise DagError(f"params '{b}' (stage '{by_path[b][0]}') lies inside params '{a}' (stage '{by_path[a][0]}')")
+                raise DagError(
+                    f"params '{b}' (stage '{by_path[b][0]}') lies inside params '{a}' (stage '{by_path[a][0]}')"
+                )
     tree: dict[str, Any] = {}
     for path, (_, cls) in by_path.items():
         node = tree
@@ -223,6 +251,7 @@ class _Validator:
         self.origins = origins
         self.all_paths = schema_leaf_paths(schema)
         self.errors: list[str] = []
+        self.mistyped: set[str] = set()
 
     def where(self, path: str) -> str:
         return self.origins.get(path, "defaults")
@@ -264,13 +293,23 @@ class _Validator:
         """Check every field of ``obj`` (set or default, nested too) against its declared range."""
         for f in dataclasses.fields(obj):
             fpath = f"{path}.{f.name}"
-            value = getattr(obj, f.name)
-            if dataclasses.is_dataclass(value):
-                self.ranges(value, fpath)
-                continue
-            problem = range_of(f).problem(value)
-            if problem:
-                self.errors.append(f"config key '{fpath}' = {value!r} at {self.where(fpath)} is out of range: {problem}")
+            if fpath not in self.mistyped:  # already reported as the wrong type
+                self.in_range(getattr(obj, f.name), range_of(f), fpath, f"{type(obj).__name__}.{f.name}")
+
+    def in_range(self, value: Any, rng: Range, path: str, field_name: str) -> None:
+        """Report ``value`` (the field ``field_name`` at ``path``) if it lies outside ``rng``."""
+        if dataclasses.is_dataclass(value):
+            self.ranges(value, path)
+            return
+        if isinstance(value, (list, tuple)) and any(dataclasses.is_dataclass(v) for v in value):
+            for i, item in enumerate(value):
+                self.in_range(item, rng, f"{path}[{i}]", field_name)
+            return
+        problem = _range_problem(rng, value)
+        if problem:
+            where = self.origins.get(path)
+            at = f"at {where}" if where else f"(the default of {field_name})"
+            self.errors.append(f"config key '{path}' = {value!r} {at} is out of range: {problem}")
 
     def dataclass(self, data: Any, cls: type, path: str) -> Any:
         if data is None:
@@ -303,6 +342,7 @@ class _Validator:
         try:
             return self._coerce(value, tp, path)
         except _Mismatch as exc:
+            self.mistyped.add(path)
             self.errors.append(
                 f"config key '{path}' at {self.where(path)}: expected {_type_name(tp)}, got {exc.got}"
             )
@@ -369,6 +409,28 @@ class _Validator:
             vt = args[1] if args else Any
             return {str(k): self._coerce(v, vt, f"{path}.{k}") for k, v in value.items()}
         raise _Mismatch(value)
+
+
+def _range_problem(rng: Range, value: Any) -> str | None:
+    """What is wrong with ``value`` (a number, a string, or lists of them) for ``rng``; None if nothing."""
+    leaves = list(_leaves(value))
+    if rng.problem(leaves) is None:
+        return None
+    bounds = dataclasses.replace(rng, finite=False).describe()  # "> 0", "in [0, 1]", "one of ..."
+    each = "every item " if isinstance(value, (list, tuple, dict)) else ""
+    if rng.choices is None and rng.finite and any(isinstance(v, float) and not math.isfinite(v) for v in leaves):
+        return f"{each}must be finite" + ("" if bounds == "any number" else f" and {bounds}")
+    return f"{each}must be {bounds}"
+
+
+def _leaves(value: Any) -> Iterable[Any]:
+    if isinstance(value, dict):
+        value = list(value.values())
+    if isinstance(value, (list, tuple)):
+        for item in value:
+            yield from _leaves(item)
+    else:
+        yield value
 
 
 class _Mismatch(Exception):

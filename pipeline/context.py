@@ -18,7 +18,8 @@ class ParamSet(dict):
         try:
             return self[name]
         except KeyError:
-            raise AttributeError(f"this stage does not declare params '{name}' (it reads: {', '.join(self) or 'none'})") from None
+            reads = ", ".join(self) or "none"
+            raise AttributeError(f"this stage does not declare params '{name}' (it reads: {reads})") from None
 
 
 class Context:
@@ -57,7 +58,8 @@ class Context:
         self.metrics: dict[str, Any] = {}
         self.log = log
 
-    def progress(self, iterable: Iterable | None = None, total: int | None = None, desc: str | None = None, unit: str = "it"):
+    def progress(self, iterable: Iterable | None = None, total: int | None = None, desc: str | None = None,
+                 unit: str = "it"):
         """A progress bar (rate and time left) on the terminal; a summary line goes to the log."""
         return _LoggedBar(self.log, iterable=iterable, total=total, desc=desc or self.stage, unit=unit)
 

@@ -95,7 +95,8 @@ class CodeFingerprinter:
                 found.extend(self._module_files(base))
                 for alias in node.names:
                     if alias.name != "*":
-                        found.extend(self._module_files(f"{base}.{alias.name}" if base else alias.name, only_module=True))
+                        name = f"{base}.{alias.name}" if base else alias.name
+                        found.extend(self._module_files(name, only_module=True))
         return found
 
     def _package_of(self, path: Path) -> list[str]:

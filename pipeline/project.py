@@ -45,7 +45,9 @@ class Project:
         known = {"stages", "store", "base_config"}
         unknown = set(tool) - known
         if unknown:
-            raise PipelineError(f"{root / 'pyproject.toml'} [tool.poke]: unknown keys {sorted(unknown)} (known: {sorted(known)})")
+            raise PipelineError(
+                f"{root / 'pyproject.toml'} [tool.poke]: unknown keys {sorted(unknown)} (known: {sorted(known)})"
+            )
         store_root = Path(store) if store else root / tool.get("store", "artifacts")
         base = tool.get("base_config")
         return cls(
@@ -67,7 +69,9 @@ class Project:
         try:
             package = importlib.import_module(self.stages_package)
         except ImportError as exc:
-            raise PipelineError(f"cannot import the stages package '{self.stages_package}' from {self.root}: {exc}") from None
+            raise PipelineError(
+                f"cannot import the stages package '{self.stages_package}' from {self.root}: {exc}"
+            ) from None
         stages: list[Stage] = []
         for info in sorted(pkgutil.iter_modules(package.__path__), key=lambda i: i.name):
             base = Path(package.__path__[0]) / info.name
@@ -94,7 +98,9 @@ class Project:
                 continue
         return str(path)
 
-    def raw_config(self, files: Iterable[str | Path] = (), overrides: Iterable[str] = (), base: str | Path | None = None) -> RawConfig:
+    def raw_config(self, files: Iterable[str | Path] = (), overrides: Iterable[str] = (),
+                   base: str | Path | None = None) -> RawConfig:
+        """The base config, the ``files`` layered on it, then the ``key=value`` overrides (not validated)."""
         layers = []
         base_path = Path(base) if base else self.base_config
         if base_path is not None and (base or base_path.is_file()):
@@ -102,7 +108,9 @@ class Project:
         layers.extend(Path(f) for f in files)
         return load_layers([(p, self.display(p)) for p in layers], overrides)
 
-    def config(self, dag: Dag, files: Iterable[str | Path] = (), overrides: Iterable[str] = (), base: str | Path | None = None) -> ResolvedConfig:
+    def config(self, dag: Dag, files: Iterable[str | Path] = (), overrides: Iterable[str] = (),
+               base: str | Path | None = None) -> ResolvedConfig:
+        """The validated config: types, unknown keys and ranges checked (ConfigError names each problem)."""
         schema = build_schema((s.name, path, cls) for s in dag.stages.values() for path, cls in s.params.items())
         return resolve(self.raw_config(files, overrides, base), schema)
 

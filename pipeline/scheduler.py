@@ -50,9 +50,44 @@ class RunSummary:
         return r.version if r else None
 
 
+@dataclass
+class ConfigVersions:
+    """The versions of a stage that one config gives (see :meth:`Scheduler.lookup`)."""
+
+    stage: str
+    key: str | None  # None when an upstream stage has no version for this config
+    versions: list[str]  # committed versions with that key, oldest first (a run restores the newest)
+    reason: str  # how the config differs from the stage's latest version ("never run" if it has none)
+    missing_upstream: list[str] = field(default_factory=list)
+
+
+@dataclass
+class _RunOptions:
+    """The arguments of one ``Scheduler.run``."""
+
+    targets: list[str]
+    only: bool
+    force: bool
+    force_all: bool
+    lock_timeout_s: float
+    verbose: bool
+    command: str
+
+
+@dataclass
+class _RunState:
+    """Where one ``Scheduler.run`` stands: stages waiting, running, resolved to a version, failed."""
+
+    summary: RunSummary
+    pending: list[str]
+    resolved: dict[str, str] = field(default_factory=dict)
+    failed: dict[str, str] = field(default_factory=dict)
+    running: dict[cf.Future, tuple[str, float]] = field(default_factory=dict)
+
+
 class Scheduler:
-    def __init__(self, project: Project, dag: Dag, config: ResolvedConfig, store: Store, echo: Callable[[str], None] | None = None,
-                 fingerprinter: CodeFingerprinter | None = None):
+    def __init__(self, project: Project, dag: Dag, config: ResolvedConfig, store: Store,
+                 echo: Callable[[str], None] | None = None, fingerprinter: CodeFingerprinter | None = None):
         """``fingerprinter``: share one between schedulers of the same code (its file digests
         are cached), e.g. to plan several configs in one process."""
         self.project = project
@@ -87,13 +122,16 @@ class Scheduler:
             else:
                 out = m["outputs"][ref.output]
                 content, path = out["content"], vdir / out["path"]
-            info[local] = {"stage": ref.stage, "output": ref.output, "version": version, "content": content, "path": str(path)}
+            info[local] = {
+                "stage": ref.stage, "output": ref.output, "version": version, "content": content, "path": str(path)
+            }
         return info
 
     def key(self, name: str, resolved: dict[str, str]) -> tuple[str, dict[str, Any], dict[str, dict]]:
         parts = self.partial_parts(name)
         info = self.input_info(name, resolved)
-        parts["inputs"] = {local: {"ref": str(self.dag[name].input_refs[local]), "content": i["content"]} for local, i in info.items()}
+        refs = self.dag[name].input_refs
+        parts["inputs"] = {local: {"ref": str(refs[local]), "content": i["content"]} for local, i in info.items()}
         return hash_json(parts), parts, info
 
     def previous(self, name: str) -> dict | None:
@@ -128,12 +166,35 @@ class Scheduler:
                     plans.append(StagePlan(name, "up-to-date", found, ""))
                 else:
                     why = explain_change(parts, prev)
-                    plans.append(StagePlan(name, "restore", found, f"restored from cache ({why})" if prev else "restored from cache"))
+                    reason = f"restored from cache ({why})" if prev else "restored from cache"
+                    plans.append(StagePlan(name, "restore", found, reason))
             else:
                 reason = "forced" if name in force else explain_change(parts, prev)
                 status = "blocked" if only and name not in targets else "will run"
                 plans.append(StagePlan(name, status, None, reason))
         return plans
+
+    # -- lookup -----------------------------------------------------------------------
+    def lookup(self, name: str) -> ConfigVersions:
+        """The versions of ``name`` this config gives: those with the key ``poke run`` would compute.
+
+        Upstream stages resolve as ``poke status`` resolves them (a cached version with their
+        key); nothing is run or restored.
+        """
+        self.dag[name]  # names a missing stage clearly
+        resolved: dict[str, str] = {}
+        for stage in self.dag.closure_order([name]):
+            if stage != name and all(u in resolved for u in self.dag[stage].upstream):
+                found = self.store.find_by_key(stage, self.key(stage, resolved)[0])
+                if found is not None:
+                    resolved[stage] = found
+        prev = self.previous(name)
+        missing = [u for u in self.dag[name].upstream if u not in resolved]
+        if missing:
+            reason = explain_change(self.partial_parts(name), prev, pending_inputs=missing)
+            return ConfigVersions(name, None, [], reason, missing)
+        key, parts, _ = self.key(name, resolved)
+        return ConfigVersions(name, key, self.store.versions_with_key(name, key), explain_change(parts, prev))
 
     # -- run --------------------------------------------------------------------------
     def run(
@@ -158,84 +219,19 @@ class Scheduler:
             self.dag[t]  # names a missing stage clearly
         executor = executor or InlineExecutor()
         order = self.dag.closure_order(targets)
-        summary = RunSummary(order=order)
-        resolved: dict[str, str] = {}
-        failed: dict[str, str] = {}
-        pending = list(order)
-        running: dict[cf.Future, tuple[str, float]] = {}
+        opts = _RunOptions(targets, only, force, force_all, lock_timeout_s, verbose, command)
+        state = _RunState(RunSummary(order=order), pending=list(order))
         started = time.time()
-        while pending or running:
-            progressed = False
-            for name in list(pending):
-                ups = self.dag[name].upstream
-                if any(u in failed for u in ups):
-                    pending.remove(name)
-                    failed[name] = "skipped"
-                    summary.results[name] = JobResult(name, "skipped")
-                    self._line(name, None, "skipped", note="upstream failed")
-                    progressed = True
-                    continue
-                if not all(u in resolved for u in ups):
-                    continue
-                pending.remove(name)
-                progressed = True
-                key, parts, info = self.key(name, resolved)
-                forced = force_all or (force and name in targets)
-                if not forced:
-                    version = self._restore(name, key)
-                    if version is not None:
-                        status = "up-to-date" if self.store.latest(name) == version else "cached"
-                        resolved[name] = version
-                        summary.results[name] = JobResult(name, status, version)
-                        self.store.set_latest(name, version)
-                        self._line(name, version, status)
-                        continue
-                if only and name not in targets:
-                    prev = self.previous(name)
-                    raise PipelineError(
-                        f"--only {' '.join(targets)}: upstream stage '{name}' is not up to date "
-                        f"({explain_change(parts, prev)}); run 'poke run {' '.join(targets)}' without --only"
-                    )
-                job = StageJob(
-                    project_root=str(self.project.root),
-                    stages_package=self.project.stages_package,
-                    stage=name,
-                    store_root=str(self.store.root),
-                    key=key,
-                    key_parts=parts,
-                    params={p: self.config.section(p) for p in self.dag[name].params},
-                    inputs={local: i["path"] for local, i in info.items()},
-                    input_info={local: {k: v for k, v in i.items() if k != "path"} for local, i in info.items()},
-                    force=forced,
-                    lock_timeout_s=lock_timeout_s,
-                    verbose=verbose,
-                    command=command,
-                )
-                if isinstance(executor, InlineExecutor) and sys.stdout.isatty():
-                    print(f"  {name:<16} {'':<15} running ...", end="\r", flush=True)
-                running[executor.submit(job)] = (name, time.monotonic())
+        while state.pending or state.running:
+            progressed = self._start_ready(state, opts, executor)
             if progressed:  # restored stages may have made others ready: look again first
-                done = [f for f in running if f.done()]
-            elif running:
-                done, _ = cf.wait(list(running), return_when=cf.FIRST_COMPLETED)
+                done = [f for f in state.running if f.done()]
+            elif state.running:
+                done, _ = cf.wait(list(state.running), return_when=cf.FIRST_COMPLETED)
             else:
-                raise PipelineError(f"internal error: stages {pending} can never become ready")
+                raise PipelineError(f"internal error: stages {state.pending} can never become ready")
             for fut in done:
-                name, t0 = running.pop(fut)
-                try:
-                    result = fut.result()
-                except Exception as exc:  # a worker process died
-                    result = JobResult(name, "failed", error=f"worker died: {type(exc).__name__}: {exc}")
-                summary.results[name] = result
-                for note in result.notes:
-                    self.echo(f"  {name}: {note}")
-                if result.status == "failed":
-                    failed[name] = result.error or "failed"
-                    self._line(name, None, "FAILED", result.duration_s)
-                else:
-                    resolved[name] = result.version
-                    self.store.set_latest(name, result.version)
-                    self._line(name, result.version, result.status, result.duration_s)
+                self._finish(fut, state)
         self.store.record_run(
             {
                 "started": started,
@@ -243,19 +239,87 @@ class Scheduler:
                 "targets": targets,
                 "command": command,
                 "config": self.config.sources,
-                "stages": {n: {"status": r.status, "version": r.version} for n, r in summary.results.items()},
+                "stages": {n: {"status": r.status, "version": r.version} for n, r in state.summary.results.items()},
             }
         )
         self.store.memo.flush()
-        failures = [summary.results[n] for n in order if n in summary.results and summary.results[n].status == "failed"]
-        if failures:
-            first = failures[0]
-            err = StageFailed(first.stage, first.error or "failed", first.log_path)
-            if len(failures) > 1:
-                others = "; ".join(f"'{f.stage}': {f.error} (log: {f.log_path})" for f in failures[1:])
-                err.args = (f"{err.args[0]}; also failed: {others}",)
-            raise err
-        return summary
+        _raise_failures(state.summary)
+        return state.summary
+
+    def _start_ready(self, state: _RunState, opts: _RunOptions, executor: Executor) -> bool:
+        """Skip, restore or submit every pending stage whose upstream is settled; True if any was."""
+        progressed = False
+        for name in list(state.pending):
+            ups = self.dag[name].upstream
+            if any(u in state.failed for u in ups):
+                state.pending.remove(name)
+                state.failed[name] = "skipped"
+                state.summary.results[name] = JobResult(name, "skipped")
+                self._line(name, None, "skipped", note="upstream failed")
+                progressed = True
+                continue
+            if not all(u in state.resolved for u in ups):
+                continue
+            state.pending.remove(name)
+            progressed = True
+            self._start(name, state, opts, executor)
+        return progressed
+
+    def _start(self, name: str, state: _RunState, opts: _RunOptions, executor: Executor) -> None:
+        """Restore ``name`` from the cache if a valid version has its key, else submit its job."""
+        key, parts, info = self.key(name, state.resolved)
+        forced = opts.force_all or (opts.force and name in opts.targets)
+        if not forced:
+            version = self._restore(name, key)
+            if version is not None:
+                status = "up-to-date" if self.store.latest(name) == version else "cached"
+                state.resolved[name] = version
+                state.summary.results[name] = JobResult(name, status, version)
+                self.store.set_latest(name, version)
+                self._line(name, version, status)
+                return
+        if opts.only and name not in opts.targets:
+            prev = self.previous(name)
+            raise PipelineError(
+                f"--only {' '.join(opts.targets)}: upstream stage '{name}' is not up to date "
+                f"({explain_change(parts, prev)}); run 'poke run {' '.join(opts.targets)}' without --only"
+            )
+        job = StageJob(
+            project_root=str(self.project.root),
+            stages_package=self.project.stages_package,
+            stage=name,
+            store_root=str(self.store.root),
+            key=key,
+            key_parts=parts,
+            params={p: self.config.section(p) for p in self.dag[name].params},
+            inputs={local: i["path"] for local, i in info.items()},
+            input_info={local: {k: v for k, v in i.items() if k != "path"} for local, i in info.items()},
+            force=forced,
+            lock_timeout_s=opts.lock_timeout_s,
+            verbose=opts.verbose,
+            command=opts.command,
+        )
+        if isinstance(executor, InlineExecutor) and sys.stdout.isatty():
+            print(f"  {name:<16} {'':<15} running ...", end="\r", flush=True)
+        state.running[executor.submit(job)] = (name, time.monotonic())
+
+    def _finish(self, fut: cf.Future, state: _RunState) -> None:
+        """Record the result of a finished job: a new version, or a failure."""
+        name, t0 = state.running.pop(fut)
+        try:
+            result = fut.result()
+        except Exception as exc:  # a worker process died
+            result = JobResult(name, "failed", error=f"worker died: {type(exc).__name__}: {exc}")
+        state.summary.results[name] = result
+        for note in result.notes:
+            self.echo(f"  {name}: {note}")
+        if result.status == "failed":
+            state.failed[name] = result.error or "failed"
+            self._line(name, None, "FAILED", result.duration_s)
+        else:
+            state.resolved[name] = result.version
+            self.store.set_latest(name, result.version)
+            self._line(name, result.version, result.status, result.duration_s)
 
     def _restore(self, name: str, key: str) -> str | None:
         version = self.store.find_by_key(name, key)
@@ -275,6 +339,19 @@ class Scheduler:
         dur = f"{duration:8.2f} s" if duration is not None else ""
         extra = f"  ({note})" if note else ""
         self.echo(f"  {name:<16} {version or '-':<15} {status:<11}{dur}{extra}")
+
+
+def _raise_failures(summary: RunSummary) -> None:
+    """Raise StageFailed for the first failed stage (in DAG order), naming the others too."""
+    results = summary.results
+    failures = [results[n] for n in summary.order if n in results and results[n].status == "failed"]
+    if failures:
+        first = failures[0]
+        err = StageFailed(first.stage, first.error or "failed", first.log_path)
+        if len(failures) > 1:
+            others = "; ".join(f"'{f.stage}': {f.error} (log: {f.log_path})" for f in failures[1:])
+            err.args = (f"{err.args[0]}; also failed: {others}",)
+        raise err
 
 
 # ----------------------------------------------------------------------------- reasons

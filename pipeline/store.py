@@ -132,6 +132,15 @@ class Store:
                 best = (m.get("finished", 0), p.name)
         return best[1] if best else None
 
+    def versions_with_key(self, stage: str, key: str) -> list[str]:
+        """Every committed version of ``stage`` with version key ``key``, oldest first."""
+        d = self.stage_dir(stage)
+        if not d.is_dir():
+            return []
+        found = [p.name for p in d.glob(key[:12] + "*") if (p / MANIFEST).is_file()]
+        found = [v for v in found if self.manifest(stage, v).get("key") == key]
+        return sorted(found, key=lambda v: (self.manifest(stage, v).get("finished", 0), v))
+
     def next_version_id(self, stage: str, key: str) -> str:
         """``key[:12]``, or ``key[:12]-N`` when that id is taken (a ``--force`` rerun)."""
         base = key[:12]

@@ -171,9 +171,11 @@ class ToyProject:
         env.pop("POKE_PROJECT", None)
         return env
 
-    def poke(self, *args: str, check: bool = True, timeout: float = 120, env: dict | None = None) -> subprocess.CompletedProcess:
+    def poke(self, *args: str, check: bool = True, timeout: float = 120,
+             env: dict | None = None) -> subprocess.CompletedProcess:
         proc = subprocess.run(
-            [*POKE_CMD, *args], cwd=self.root, env=self.env(**(env or {})), capture_output=True, text=True, timeout=timeout
+            [*POKE_CMD, *args], cwd=self.root, env=self.env(**(env or {})), capture_output=True, text=True,
+            timeout=timeout,
         )
         if check and proc.returncode != 0:
             raise AssertionError(f"poke {' '.join(args)} exited {proc.returncode}\n{proc.stdout}\n{proc.stderr}")

@@ -9,6 +9,7 @@ import pytest
 
 from pipeline.config import build_schema, load_layers, resolve
 from pipeline.errors import ConfigError, DagError
+from pipeline.params import choice, positive, share
 
 
 @dataclass
@@ -71,7 +72,8 @@ def test_unknown_section_and_nested_keys(tmp_path):
 def test_unknown_override_key_points_at_the_override():
     with pytest.raises(ConfigError) as exc:
         resolve(load_layers([], ["reconstruct.optim.lrr=1"]), SCHEMA)
-    assert "'reconstruct.optim.lrr' at -s reconstruct.optim.lrr=1; did you mean 'reconstruct.optim.lr'?" in str(exc.value)
+    expected = "'reconstruct.optim.lrr' at -s reconstruct.optim.lrr=1; did you mean 'reconstruct.optim.lr'?"
+    assert expected in str(exc.value)
 
 
 @pytest.mark.parametrize(
@@ -129,3 +131,39 @@ def test_cli_config_shows_values_and_origins(toy):
     assert "double.factor = 2   # configs/base.yaml:4" in out
     assert "other.inner.size = 4   # -s other.inner.size=4" in out
     assert "other.rate = 0.001   # default" in out
+
+
+@dataclass
+class Item:
+    scale: float = positive(1.0)
+
+
+@dataclass
+class Ranged:
+    width: int = positive(640)
+    share_: float = share(0.5)
+    mode: str = choice("grid", "grid", "frequency")
+    items: list[Item] = field(default_factory=list)
+
+
+RANGED = build_schema([("s", "r", Ranged)])
+
+
+def test_list_items_remember_their_line_and_an_override_replaces_them(tmp_path):
+    f = _write(tmp_path, "items.yaml", "r:\n  items:\n    - scale: 2.0\n    - scale: -1.0\n")
+    with pytest.raises(ConfigError) as exc:
+        resolve(load_layers([f]), RANGED)
+    assert "config key 'r.items[1].scale' = -1.0 at items.yaml:4 is out of range: must be > 0" in str(exc.value)
+    raw = load_layers([f], ["r.items=[{scale: 3}]"])
+    assert raw.origins["r.items[0].scale"] == "-s r.items=[{scale: 3}]" and "r.items[1]" not in raw.origins
+    assert resolve(raw, RANGED).section("r").items == [Item(3.0)]
+
+
+def test_a_value_of_the_wrong_type_is_not_also_reported_out_of_range():
+    with pytest.raises(ConfigError) as exc:
+        resolve(load_layers([], ["r.mode=3", "r.width=-1", "r.share_=.nan"]), RANGED)
+    msg = str(exc.value)
+    assert msg.count("\n") == 3 and msg.count("'r.mode'") == 1
+    assert "config key 'r.mode' at -s r.mode=3: expected str, got int 3" in msg
+    assert "config key 'r.width' = -1 at -s r.width=-1 is out of range: must be > 0" in msg
+    assert "'r.share_' = nan at -s r.share_=.nan is out of range: must be finite and in [0, 1]" in msg

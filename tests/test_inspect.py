@@ -78,9 +78,57 @@ def test_compare_finds_a_downstream_version_reused_from_an_identical_sibling(toy
 def test_versions_lists_latest_and_tags(toy):
     _tagged_variants(toy)
     out = toy.poke("versions", "double").stdout
-    lines = [l for l in out.splitlines() if l[:1] in ("*", " ") and "-" in l and ":" in l]
+    lines = [line for line in out.splitlines() if line[:1] in ("*", " ") and "-" in line and ":" in line]
     assert len(lines) == 2
     assert lines[0].rstrip().endswith("full") and lines[1].startswith("*") and lines[1].rstrip().endswith("triple")
+
+
+def _version_rows(out: str) -> list[str]:
+    """The version ids in `poke versions` output."""
+    return [line[2:].split()[0] for line in out.splitlines()
+            if line[:1] in ("*", " ") and line[2:3].isalnum() and not line.startswith("  version")]
+
+
+def test_show_versions_and_path_find_the_version_a_config_gives(toy):
+    toy.write("configs/three.yaml", "double:\n  factor: 3\n")
+    toy.write("configs/four.yaml", "source:\n  n: 4\ndouble:\n  factor: 4\n")
+    toy.poke("run", "sink", "-c", "configs/three.yaml")
+    toy.poke("run", "sink", "-c", "configs/four.yaml")
+    toy.reset_counter()
+    found = {}
+    for cfg, factor in (("configs/three.yaml", 3), ("configs/four.yaml", 4)):
+        shown = json.loads(toy.poke("show", "double", "-c", cfg, "--json").stdout)
+        assert shown["params"] == {"double": {"factor": factor}}
+        path = toy.poke("show", "double", "-c", cfg, "--path").stdout.strip()
+        assert path == shown["path"] and (toy.store / "double" / shown["version"]).samefile(path)
+        assert _version_rows(toy.poke("versions", "double", "-c", cfg).stdout) == [shown["version"]]
+        sink = toy.poke("show", "sink", "-c", cfg, "--path").stdout.strip()
+        found[cfg] = (shown["version"], sink)
+    assert found["configs/three.yaml"][0] != found["configs/four.yaml"][0]
+    assert found["configs/three.yaml"][1] != found["configs/four.yaml"][1]
+    # the same config given as overrides finds the same version; without -c/-s: the latest
+    by_set = toy.poke("show", "double", "-s", "double.factor=3", "--path").stdout.strip()
+    assert by_set.endswith(found["configs/three.yaml"][0])
+    assert toy.poke("show", "double", "--path").stdout.strip().endswith(found["configs/four.yaml"][0])
+    assert len(_version_rows(toy.poke("versions", "double").stdout)) == 2
+    assert toy.runs() == []  # looking a version up runs nothing
+    toy.poke("run", "double", "-c", "configs/three.yaml", "--force")
+    assert len(_version_rows(toy.poke("versions", "double", "-c", "configs/three.yaml").stdout)) == 2
+
+
+def test_a_config_never_run_is_a_clear_error(toy):
+    toy.poke("run", "sink", "-s", "double.factor=3")
+    for args in (["show", "double"], ["show", "double", "--path"], ["versions", "double"]):
+        proc = toy.poke(*args, "-s", "double.factor=7", check=False)
+        assert proc.returncode == 1 and proc.stdout == ""
+        assert "stage 'double' was never run with this config (configs/base.yaml + -s double.factor=7)" in proc.stderr
+        assert "params changed: double.factor 3 → 7" in proc.stderr
+        assert "to compute it: poke run double -s double.factor=7" in proc.stderr
+    proc = toy.poke("show", "sink", "--base", "configs/base.yaml", check=False)  # factor 2: never run
+    assert proc.returncode == 1 and "its upstream double has no version for it either" in proc.stderr
+    assert "to compute it: poke run sink --base configs/base.yaml" in proc.stderr
+    proc = toy.poke("show", "double@latest", "-s", "double.factor=3", check=False)
+    assert proc.returncode == 1 and "give one or the other" in proc.stderr
 
 
 def test_bad_specs_and_tags_are_clear_errors(toy):

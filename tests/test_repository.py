@@ -25,9 +25,9 @@ def test_repo_dag_loads_and_default_config_validates(tmp_path):
 def test_repo_status_on_a_fresh_store_lists_every_stage_as_never_run(tmp_path):
     proc = _poke_repo(tmp_path, "status")
     assert proc.returncode == 0, proc.stderr
-    lines = [l.split() for l in proc.stdout.splitlines() if l.strip()]
-    assert {"scene", "capture", "proposals", "poke"} <= {l[0] for l in lines}
-    assert all("never run" in " ".join(l) for l in lines)
+    rows = [line.split() for line in proc.stdout.splitlines() if line.strip()]
+    assert {"scene", "capture", "proposals", "poke"} <= {row[0] for row in rows}
+    assert all("never run" in " ".join(row) for row in rows)
 
 
 def test_unknown_key_in_repo_config_is_rejected(tmp_path):
