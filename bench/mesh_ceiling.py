@@ -99,9 +99,10 @@ def main() -> None:
     out = REPO / args.json
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(rows, indent=1))
-    lines = ["| object | voxel (mm) | C.D. (x1000 m²) | F @ 1 cm | N.C. | GT samples > 5 mm off |", "|---|---|---|---|---|---|"]
-    lines += [f"| {r['object']} | {r['voxel_mm']:g} | {r['chamfer']:.4f} | {r['fscore']:.3f} | {r['normal_consistency']:.3f} | "
-              f"{r['gt_samples_over_5mm']:.3f} |" for r in rows]
+    lines = ["| object | voxel (mm) | C.D. (x1000 m²) | F @ 1 cm | N.C. | GT samples > 5 mm off |",
+             "|---|---|---|---|---|---|"]
+    lines += [f"| {r['object']} | {r['voxel_mm']:g} | {r['chamfer']:.4f} | {r['fscore']:.3f} | "
+              f"{r['normal_consistency']:.3f} | {r['gt_samples_over_5mm']:.3f} |" for r in rows]
     out.with_suffix(".md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 

@@ -16,7 +16,7 @@ over each rest segment of `pose_init`'s track), beside the stored run's and `pos
 - an error the oracle start keeps small, but the stored run has, is the optimiser's: it
   stays in `pose_init`'s basin (the objective holds the truth, but cannot reach it from init);
 - an error the oracle start grows as well is the objective's: its minimum is not at the truth.
-Writes `bench/out/oracle_init.md` and `.json`; the run's own files go to
+Writes `bench/out/oracle_init` (.md and .json); the run's own files go to
 `bench/out/oracle_init/` (overwritten). This reads the ground truth on purpose: it is an
 evaluation of the objective, not a pipeline stage. Takes one `reconstruct` run (~7 min).
 """
@@ -40,8 +40,9 @@ sys.path.insert(0, str(REPO))
 from pipeline.config import RawConfig, build_schema, resolve  # noqa: E402
 from pipeline.context import Context  # noqa: E402
 from stages import reconstruct as reconstruct_stage  # noqa: E402
-from stages.neural import training as R  # noqa: E402
-from stages.evaluate import per_frame_pose_errors  # noqa: E402
+from stages.neural import labels as neural_labels  # noqa: E402
+from stages.neural.params import ReconstructParams  # noqa: E402
+from stages.evaluation.pose_errors import per_frame_pose_errors  # noqa: E402
 from stages.geometry.transforms import invert  # noqa: E402
 from stages.tracking.pose_tracks import read_pose_tracks  # noqa: E402
 from stages.tracking.rest_registration import RestRegistrationParams, rest_segments  # noqa: E402
@@ -96,7 +97,7 @@ def main() -> None:
     inputs = {}
     for key, ref in manifest["inputs"].items():
         inputs[key] = output_path(version_folder(store, ref["stage"], ref["version"]), ref["output"])
-    schema = build_schema([("reconstruct", "reconstruct", reconstruct_stage.ReconstructParams)])
+    schema = build_schema([("reconstruct", "reconstruct", ReconstructParams)])
     params = resolve(RawConfig(data={"reconstruct": manifest["params"]["reconstruct"]}), schema).params
     evaluation = json.loads(poke("show", f"evaluate@{versions['evaluate']}", "--json", "--store", str(store)))
     names = {str(r["proposal"]): name for name, r in evaluation["metrics"]["objects"].items()}
@@ -115,10 +116,12 @@ def main() -> None:
     inputs["poses"] = out / "init"
     if args.gt_labels:
         labels = segmentation_labels(gt_dir, kept, names)
-        R.rest_frame_labels = lambda *a, **kw: labels  # the stage calls it once, on the flow labels
+        # neural_labels.training_labels calls it once, on the flow labels
+        neural_labels.rest_frame_labels = lambda *a, **kw: labels
     log = logging.getLogger("oracle_init")
     logging.basicConfig(level=logging.INFO, format="%(message)s")
-    ctx = Context("reconstruct", "oracle", params, inputs, {}, {k: k for k in reconstruct_stage.STAGE.outputs}, out, log)
+    outputs = {k: k for k in reconstruct_stage.STAGE.outputs}
+    ctx = Context("reconstruct", "oracle", params, inputs, {}, outputs, out, log)
     for path in ctx.outputs.values():
         path.mkdir(parents=True, exist_ok=True)
     reconstruct_stage.run(ctx)
@@ -131,11 +134,13 @@ def main() -> None:
         rows[name] = {run: error_summary(tr[int(k)], gt_frames, name, kept, segments) for run, tr in runs.items()}
     title = "training labels: the simulator's segmentation" if args.gt_labels else "training labels: the stored run's"
     lines = ["# Reconstruction from the true poses", "", f"versions: {json.dumps(versions)}", "", title, "",
-             "| object | run | rotation mean / max (°) | translation mean / max (cm) | per rest: rotation (°) / translation (cm) |",
+             "| object | run | rotation mean / max (°) | translation mean / max (cm) "
+             "| per rest: rotation (°) / translation (cm) |",
              "|---|---|---|---|---|"]
     for name, by_run in rows.items():
         for run, r in by_run.items():
-            rests = "; ".join(f"{s['frames'][0]}–{s['frames'][1]} {s['rot_deg']:.2f} / {s['trans_cm']:.3f}" for s in r["rests"])
+            rests = "; ".join(f"{s['frames'][0]}–{s['frames'][1]} {s['rot_deg']:.2f} / {s['trans_cm']:.3f}"
+                              for s in r["rests"])
             lines.append(f"| {name} | {run} | {r['rot_mean_deg']:.3f} / {r['rot_max_deg']:.2f} | "
                          f"{r['trans_mean_cm']:.3f} / {r['trans_max_cm']:.3f} | {rests} |")
     out.with_suffix(".md").write_text("\n".join(lines) + "\n")

@@ -5,7 +5,7 @@
 Brings the default (or the variant ARGS name) up to `evaluate`, then, for every rest segment
 of the object's `pose_init` track after the first (the ones `stages.tracking.rest_registration`
 re-registers):
-- rest registration as it was before 13a8ec8 (one frame, the whole model; the rest
+- the earlier rest registration (one frame, the whole model; the rest
   registration now averages the rest's depth, uses the visible model points only and several
   starts: `bench/rest_registration.py`): ICP (point-to-plane, radii 15 / 7.5 / 3.75 mm) of the
   object's proposal points against the segment's middle frame, started once from `pose_init`'s pose
@@ -16,8 +16,8 @@ re-registers):
   spread evenly over the segment, with the object's pose moved from the refined one (alpha 0)
   along the geodesic to the true one (alpha 1).
 An objective whose minimum is not at the truth (ICP leaving the true pose, the scene's loss
-rising towards it) cannot be fixed by optimising harder. Writes
-`bench/out/pose_ambiguity.md` and `.json`.
+rising towards it) cannot be fixed by optimising harder. Writes `bench/out/pose_ambiguity`
+(.md and .json).
 """
 
 from __future__ import annotations
@@ -31,18 +31,21 @@ import imageio.v3 as iio
 import numpy as np
 import torch
 
-from poke_runs import evaluated_folders, poke
+from poke_runs import evaluated_folders
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from stages.neural import training as R  # noqa: E402
+from stages.neural.checkpoints import load_scene  # noqa: E402
+from stages.neural.data import load_training_data  # noqa: E402
+from stages.neural.mask_rendering import projected_box_rect  # noqa: E402
+from stages.neural.params import SampleCounts  # noqa: E402
+from stages.neural.renderers import render_rays_chunked  # noqa: E402
 from stages.geometry.camera import PinholeCamera  # noqa: E402
 from stages.geometry.transforms import invert, rotation_angle, transform_points  # noqa: E402
 from stages.tracking.pose_tracks import read_pose_tracks  # noqa: E402
-from stages.recording.mcap_io import Recording  # noqa: E402
+from stages.recording.reader import Recording  # noqa: E402
 from stages.geometry.registration import icp  # noqa: E402
-from stages.reconstruct import SampleCounts  # noqa: E402
 from stages.tracking.rest_registration import RestRegistrationParams, evenly_spaced, rest_segments  # noqa: E402
 from stages.neural.se3 import se3_exp, se3_log  # noqa: E402
 
@@ -56,7 +59,7 @@ def pose_error(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
 
 
 def icp_from(model: np.ndarray, scene_w: np.ndarray, T_start: np.ndarray, p: RestRegistrationParams) -> np.ndarray:
-    """The rest registration's ICP before 13a8ec8 of ``model`` (N, 3, object frame) placed at ``T_start``
+    """The earlier rest registration's ICP of ``model`` (N, 3, object frame) placed at ``T_start``
     against the scene points (M, 3, world) near it -> the registered T_world_object."""
     from scipy.spatial import cKDTree
 
@@ -68,7 +71,8 @@ def icp_from(model: np.ndarray, scene_w: np.ndarray, T_start: np.ndarray, p: Res
     return C @ T_start
 
 
-def scene_loss(scene, data, k: int, frames: list[int], T_target: dict[int, np.ndarray], alpha: float) -> tuple[float, float]:
+def scene_loss(scene, data, k: int, frames: list[int], T_target: dict[int, np.ndarray],
+               alpha: float) -> tuple[float, float]:
     """Mean colour L1 and depth L1 (mm, where measured) over the object's projected box in
     the scene's kept frames ``frames`` (data holding those frames, in that order), with
     object k's pose moved a share ``alpha`` of the way to ``T_target[i]``."""
@@ -85,7 +89,7 @@ def scene_loss(scene, data, k: int, frames: list[int], T_target: dict[int, np.nd
             T_a = T_now @ se3_exp(alpha * se3_log(D)).numpy()
             xi = se3_exp(scene.frame_twists()[k, i].double()).numpy()
             scene.T_init[k, i] = torch.as_tensor(T_a @ np.linalg.inv(xi), dtype=torch.float32)
-            rect = R.projected_box_rect(T_now, lo, hi, data)
+            rect = projected_box_rect(T_now, lo, hi, data)
             if rect is None:
                 continue
             u0, v0, u1, v1 = rect
@@ -93,7 +97,7 @@ def scene_loss(scene, data, k: int, frames: list[int], T_target: dict[int, np.nd
             free = ~data.robot[j, vv, uu].numpy()  # no rays in robot masks, as in training
             vv, uu = vv[free], uu[free]
             b = data.batch(np.full(len(vv), j), vv, uu, "cpu")
-            out = R.render_rays_chunked(scene, b["origins"], b["dirs"], torch.full((len(vv),), i), counts,
+            out = render_rays_chunked(scene, b["origins"], b["dirs"], torch.full((len(vv),), i), counts,
                                         depth_hint=b["depth"])
             colour += float((out["rgb"] - b["rgb"]).abs().mean(-1).sum())
             n += len(vv)
@@ -131,7 +135,7 @@ def main() -> None:
     normal, offset = np.asarray(plane["normal"]), float(plane["offset"])
     with np.load(props / "points.npz") as npz:
         model = transform_points(invert(track[kept[0]]), npz[f"proposal_{args.object}"].astype(np.float64))
-    scene, meta = R.load_scene(folder("reconstruct") / "checkpoints")
+    scene, meta = load_scene(folder("reconstruct") / "checkpoints")
     k = meta["object_ids"].index(args.object)
     scene_kept = meta["kept"]
     T_ours = scene.object_poses().double().numpy()[k]
@@ -152,22 +156,26 @@ def main() -> None:
         truth = G[t] @ anchor_init
         row = {"segment": [seg[0], seg[-1]], "frame": t}
         for start, T0 in (("init", track[t]), ("truth", truth)):
-            row[f"icp_from_{start}"] = {"start": pose_error(T0, truth), "end": pose_error(icp_from(model, pts, T0, p), truth)}
+            before = pose_error(T0, truth)
+            row[f"icp_from_{start}"] = {"start": before, "end": pose_error(icp_from(model, pts, T0, p), truth)}
         idx = evenly_spaced([scene_kept.index(s) for s in seg if s in scene_kept], args.frames_per_segment)
         row["ours"] = pose_error(T_ours[scene_kept.index(t)], G[t] @ anchor_ours)
-        data = R.load_training_data(rec, [scene_kept[i] for i in idx], folder("masks") / "masks", robot_dir, lambda x, **kw: x)
+        data = load_training_data(rec, [scene_kept[i] for i in idx], folder("masks") / "masks", robot_dir,
+                                  lambda x, **kw: x)
         target = {i: G[scene_kept[i]] @ anchor_ours for i in idx}
         row["scene_loss"] = {str(a): scene_loss(scene, data, k, idx, target, a) for a in ALPHAS}
         rows.append(row)
         print(json.dumps(row), flush=True)
     lines = [f"# {args.name} (object {args.object}): does each objective prefer the true rest pose?", "",
              f"versions: pose_init {versions['pose_init']}, reconstruct {versions['reconstruct']}", "",
-             "| rest segment (frame) | ICP from init: start → end (°, cm) | ICP from truth: end (°, cm) | ours (°, cm) | "
+             "| rest segment (frame) | ICP from init: start → end (°, cm) | ICP from truth: end (°, cm) "
+             "| ours (°, cm) | "
              "scene colour / depth (mm) L1 at ours → halfway → truth |", "|---|---|---|---|---|"]
     for r in rows:
         a, b = r["icp_from_init"], r["icp_from_truth"]
         sl = " → ".join(f"{c:.5f} / {d:.3f}" for c, d in r["scene_loss"].values())
-        lines.append(f"| {r['segment'][0]}–{r['segment'][1]} ({r['frame']}) | {a['start'][0]:.2f}, {a['start'][1]:.3f} → "
+        lines.append(f"| {r['segment'][0]}–{r['segment'][1]} ({r['frame']}) | "
+                     f"{a['start'][0]:.2f}, {a['start'][1]:.3f} → "
                      f"{a['end'][0]:.2f}, {a['end'][1]:.3f} | {b['end'][0]:.2f}, {b['end'][1]:.3f} | "
                      f"{r['ours'][0]:.2f}, {r['ours'][1]:.3f} | {sl} |")
     out = Path(args.out)

@@ -39,9 +39,11 @@ def run_budget(store: Path, variant: str, budget: float) -> dict:
     if proc.returncode != 0:
         return {"variant": variant, "budget_s": budget, "error": (proc.stderr.strip().splitlines() or ["failed"])[-1]}
     versions = run_versions(proc.stdout)
-    show = lambda stage: json.loads(subprocess.run([*poke_cmd(), "show", f"{stage}@{versions[stage]}", "--json",
-                                                    "--store", str(store)],
-                                                   cwd=REPO, capture_output=True, text=True, check=True).stdout)
+
+    def show(stage: str) -> dict:
+        return json.loads(subprocess.run([*poke_cmd(), "show", f"{stage}@{versions[stage]}", "--json", "--store",
+                                          str(store)], cwd=REPO, capture_output=True, text=True, check=True).stdout)
+
     ev, rc = show("evaluate"), show("reconstruct")
     objects = {name: {"fscore": r.get("fscore"), "rot_mean_deg": r["rot_mean_deg"], "chamfer": r.get("chamfer")}
                for name, r in ev["metrics"]["objects"].items()}
@@ -73,8 +75,10 @@ def plot(rows: list[dict], path: Path) -> None:
             axes[0].plot(x, [r["objects"][name]["fscore"] or 0 for r in rs], "o-", label=f"{variant}: {name}")
             axes[1].plot(x, [r["objects"][name]["rot_mean_deg"] for r in rs], "o-", label=f"{variant}: {name}")
     axes[0].axhline(0.9, color="grey", lw=0.8, ls="--")
-    axes[0].set(xlabel="training budget (min)", ylabel="F-score @ 1 cm", ylim=(0, 1))
-    axes[1].set(xlabel="training budget (min)", ylabel="rotation error mean (deg)")
+    axes[0].set(xlabel="training budget (min)", ylabel="F-score @ 1 cm", ylim=(0, 1),
+                title="mesh F-score against the training budget")
+    axes[1].set(xlabel="training budget (min)", ylabel="rotation error mean (deg)",
+                title="pose rotation error against the training budget")
     axes[0].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -106,7 +110,8 @@ def main() -> int:
         if "error" in r:
             print(f"| {r['variant']} | {r['budget_s'] / 60:g} | failed: {r['error']} | | |")
         else:
-            print(f"| {r['variant']} | {r['budget_s'] / 60:g} | {r['iterations']} | {r['mean_fscore']:.3f} | {r['mean_rot_deg']:.2f} |")
+            print(f"| {r['variant']} | {r['budget_s'] / 60:g} | {r['iterations']} | {r['mean_fscore']:.3f} | "
+                  f"{r['mean_rot_deg']:.2f} |")
     print(f"\ntime to mean F-score 0.9: {summary}; ratio paper/default: {ratio if ratio else 'not measurable'}")
     return 0
 

@@ -154,7 +154,8 @@ def test_a_sphere_cut_by_a_tilted_plane_keeps_the_cap_above_it_closed():
     assert mesh.volume == pytest.approx(np.pi * cap**2 * (3 * RADIUS - cap) / 3, rel=0.03)
     on_plane = np.abs(height) < VOXEL / 2
     cut_radius = np.sqrt(RADIUS**2 - h**2)
-    assert np.linalg.norm(mesh.vertices[on_plane] - (centre - h * n), axis=1).max() == pytest.approx(cut_radius, abs=VOXEL)
+    rim = np.linalg.norm(mesh.vertices[on_plane] - (centre - h * n), axis=1)
+    assert rim.max() == pytest.approx(cut_radius, abs=VOXEL)
 
 
 def test_smoothing_the_sdf_removes_grid_scale_ripples_and_keeps_the_cut_sharp():
@@ -188,7 +189,7 @@ def test_smoothing_the_sdf_removes_grid_scale_ripples_and_keeps_the_cut_sharp():
 
 def test_the_support_plane_moves_into_the_object_frame():
     from stages.geometry.transforms import rotvec_to_matrix
-    from stages.mesh import support_plane_in_object_frame
+    from stages.meshing.object_meshes import support_plane_in_object_frame
 
     T = np.eye(4)
     T[:3, :3] = rotvec_to_matrix(np.array([0.4, -0.3, 1.2]))
@@ -303,7 +304,8 @@ def test_sample_surface_skips_faces_inside_other_closed_parts():
     x, side = points[:, 0], np.abs(points[:, 1:]).max(axis=1)
     # no sample on the faces hidden inside the other box: the thin box's end at x = -2 cm, its
     # sides within the big box, and the middle of the big box's end at x = +2 cm
-    assert not (np.isclose(x, -0.02) | ((x < 0.0199) & np.isclose(side, 0.04)) | (np.isclose(x, 0.02) & (side < 0.0399))).any()
+    hidden = np.isclose(x, -0.02) | ((x < 0.0199) & np.isclose(side, 0.04)) | (np.isclose(x, 0.02) & (side < 0.0399))
+    assert not hidden.any()
     # the outer area is evenly covered: the big box's far end (1e-2 m²) has its share of
     # the outer area (0.068 - 0.0064 + 4 * 0.0064 + 0.0064 = 0.0936 m²)
     assert abs(np.isclose(x, -0.1).mean() - 0.01 / 0.0936) < 0.01

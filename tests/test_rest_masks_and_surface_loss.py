@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 import torch
 
-from stages.neural.scene import DecomposedScene
 from stages.neural.fields import BackgroundField, ObjectSDF
-from stages.reconstruct import BackgroundFieldParams, ObjectFieldParams
-from stages.neural.training import (MaskGeometry, above_support_regions, anchor_labels, relabel, rest_frame_labels,
-                                   surface_loss)
+from stages.neural.labels import MaskGeometry, above_support_regions, anchor_labels, relabel, rest_frame_labels
+from stages.neural.losses import surface_loss
+from stages.neural.params import BackgroundFieldParams, ObjectFieldParams
+from stages.neural.scene import DecomposedScene
 
 
 def _pushed_block_frames():

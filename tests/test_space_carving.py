@@ -105,8 +105,8 @@ def test_the_solid_core_loss_is_the_mean_outside_depth_of_the_core_and_fills_it(
     out to a 7 cm cube: the loss is the mean of max(d, 0) over the core's points (0 on the
     points inside the sphere), and minimising it grows the surface over the core."""
     from stages.neural.fields import ObjectSDF
-    from stages.reconstruct import ObjectFieldParams
-    from stages.neural.training import solid_core_loss
+    from stages.neural.losses import solid_core_loss
+    from stages.neural.params import ObjectFieldParams
     from stages.neural.space_carving import SolidCore
 
     obj = ObjectSDF([-0.1] * 3, [0.1] * 3, ObjectFieldParams())

@@ -64,7 +64,7 @@ def extract_isosurface(sdf_fn: SdfFn, bounds_min, bounds_max, voxel_m: float,
     bounds_min, bounds_max: (3,) corners of the box to mesh, metres; the grid starts at
     bounds_min with step voxel_m and covers bounds_max. The function is evaluated `chunk`
     points at a time, so memory stays bounded by the (float32) grid itself. ``progress``
-    (like a stage's ``ctx.progress``) wraps the chunk loop; default: a plain tqdm bar.
+    (a tqdm-like callable: iterable, desc, unit) wraps the chunk loop; default: a plain tqdm bar.
 
     ``smoothing_m`` > 0: the sampled distances are filtered by a Gaussian of that standard
     deviation (metres) before the surface is extracted. A flat or linear stretch of the field
@@ -88,7 +88,8 @@ def extract_isosurface(sdf_fn: SdfFn, bounds_min, bounds_max, voxel_m: float,
     if progress is not None and len(starts) >= _PROGRESS_MIN_CHUNKS:
         chunks = progress(starts, desc="marching cubes", unit="chunk")
     else:
-        chunks = tqdm(starts, desc="marching cubes", unit="chunk", disable=len(starts) < _PROGRESS_MIN_CHUNKS, leave=False)
+        chunks = tqdm(starts, desc="marching cubes", unit="chunk", disable=len(starts) < _PROGRESS_MIN_CHUNKS,
+                      leave=False)
     for start in chunks:
         stop = min(start + chunk, total)
         index = np.stack(np.unravel_index(np.arange(start, stop), shape), axis=1)

@@ -78,12 +78,13 @@ def grid_lookup(grid: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         return out.view(grid.shape[1], n).t()
     m = -(-n // k)
     parts = F.pad(u, (0, 0, 0, m * k - n)).view(k, m, 1, 1, 3)
-    out = F.grid_sample(grid.expand(k, -1, -1, -1, -1), parts, mode="bilinear", padding_mode="border", align_corners=True)
+    out = F.grid_sample(grid.expand(k, -1, -1, -1, -1), parts, mode="bilinear", padding_mode="border",
+                        align_corners=True)
     return out.view(k, grid.shape[1], m).permute(0, 2, 1).reshape(k * m, grid.shape[1])[:n]
 
 
-# split when points * this >= the grid's values: measured on the default scene's grids on 2
-# cores (with fewer points, zeroing the per-item gradient buffers costs more than the split saves)
+# split when points * this >= the grid's values: with fewer points, zeroing the per-item
+# gradient buffers costs more than the split saves
 _SPLIT_POINTS_PER_CELL = 40
 
 
@@ -138,7 +139,8 @@ class ObjectSDF(nn.Module):
         self.sdf_net = mlp(self.encoding.out_dim + 3, p.hidden, p.layers, 1 + self.GEO_FEATURES, p.activation)
         nn.init.zeros_(self.sdf_net[-1].weight)
         nn.init.zeros_(self.sdf_net[-1].bias)
-        self.colour_net = mlp(self.GEO_FEATURES + self.encoding.out_dim + 3, p.hidden, max(1, p.colour_layers), 3, p.activation)
+        self.colour_net = mlp(self.GEO_FEATURES + self.encoding.out_dim + 3, p.hidden, max(1, p.colour_layers), 3,
+                              p.activation)
         lo_t, hi_t = torch.as_tensor(lo, dtype=torch.float32), torch.as_tensor(hi, dtype=torch.float32)
         self.register_buffer("lo", lo_t)
         self.register_buffer("hi", hi_t)

@@ -5,7 +5,8 @@ opacity alpha = 1 - exp(-sigma_bar delta) is shared among the fields in proporti
 densities, alpha_k = sigma_k / sigma_bar alpha, and the colour is sum_i T_i sum_k alpha_k c_k.
 
 Rays are ``origins + t * dirs`` with ``dirs`` scaled so that t is the camera z-depth (metres);
-``dir_norms`` converts steps in t to metres.
+``dir_norms`` converts steps in t to metres. ``render_rays_chunked`` renders a trained scene's
+rays in chunks, without gradients.
 """
 
 from __future__ import annotations
@@ -54,3 +55,17 @@ def composite(t: torch.Tensor, dir_norms: torch.Tensor, sigmas: torch.Tensor, co
     rgb = None if colours is None else (field_weights[..., None] * colours).sum((0, 2))
     return {"rgb": rgb, "depth": (weights * t).sum(-1), "opacity": weights.sum(-1),
             "field_opacity": field_weights.sum(-1), "weights": weights, "transmittance": trans}
+
+
+@torch.no_grad()
+def render_rays_chunked(scene, origins, dirs, frames, counts, chunk=32768, depth_hint=None, **kw) -> dict:
+    """``scene.render`` of rays (origins, dirs (R, 3), frames (R,)) without gradients and without
+    jitter, ``chunk`` rays at a time; ``depth_hint`` (R,) metres or None. Returns rgb (R, 3),
+    depth (R,), opacity (R,) and field_opacity (fields, R), those the render gave."""
+    outs = []
+    for s in range(0, len(dirs), chunk):
+        hint = None if depth_hint is None else depth_hint[s:s + chunk]
+        o = scene.render(origins[s:s + chunk], dirs[s:s + chunk], frames[s:s + chunk], counts, jitter=False,
+                         depth_hint=hint, **kw)
+        outs.append({k: v for k, v in o.items() if k in ("rgb", "depth", "opacity", "field_opacity") and v is not None})
+    return {k: torch.cat([o[k] for o in outs], dim=-1 if k == "field_opacity" else 0) for k in outs[0]}

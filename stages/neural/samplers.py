@@ -78,7 +78,8 @@ class RaySampler:
             inside = self.object_pixels[self.rng.integers(0, len(self.object_pixels), size=n_obj)]
         else:
             f = frames[self.rng.integers(0, len(frames), size=n_obj)]
-            inside = self.object_pixels[self.object_start[f] + (self.rng.random(n_obj) * self.object_count[f]).astype(np.int64)]
+            offset = (self.rng.random(n_obj) * self.object_count[f]).astype(np.int64)
+            inside = self.object_pixels[self.object_start[f] + offset]
         return inside if n_obj == n else np.concatenate([inside, self._anywhere(self.free, n - n_obj, frames)])
 
     def unravel(self, flat: np.ndarray):

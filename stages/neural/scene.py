@@ -109,17 +109,44 @@ class DecomposedScene(nn.Module):
                jitter: bool = True, with_background: bool = True, with_objects: bool = True,
                with_colour: bool = True) -> dict:
         """Render rays (origins, dirs: (R, 3) world, dirs with camera-z component 1) of frames (R,).
-        ``counts`` (a ``reconstruct.SampleCounts``) sets the samples per ray. ``with_colour``
+        ``counts`` (a ``stages.neural.params.SampleCounts``) sets the samples per ray; ``depth_hint``
+        (R,) metres (0 or non-finite = none) centres the near-depth samples. ``with_colour``
         False: densities only, no radiance is evaluated and ``rgb`` is None (masks and depth
         need no colour, and the (fields, rays, samples, 3) colours are most of the work).
 
-        Returns composite()'s dict plus, per object, the samples inside its box (for the
-        sparsity and Eikonal losses): ``object_samples`` = [(ray index (M,), t (M,),
-        density (M,), object-frame points (M, 3), sample index (M,), interval (M,))], the
-        interval being the ray length (m) from the sample to the next one or to where the
-        ray leaves the object's box, whichever is nearer."""
+        Returns composite()'s dict plus ``t`` (R, S), the sorted sample depths, and, per object,
+        the samples inside its box (for the sparsity and Eikonal losses): ``object_samples`` =
+        [(ray index (M,), t (M,), density (M,), object-frame points (M, 3), sample index (M,),
+        interval (M,))] or None, the interval being the ray length (m) from the sample to the
+        next one or to where the ray leaves the object's box, whichever is nearer."""
         R = origins.shape[0]
         norms = dirs.norm(dim=-1)
+        t, spans, o_obj, d_obj = self._sample_depths(origins, dirs, frames, counts, depth_hint, generator, jitter,
+                                                      with_objects)
+        S = t.shape[1]
+        n_fields = 1 + len(self.objects)
+        sigmas = torch.zeros(n_fields, R, S, device=t.device)
+        colours = torch.zeros(n_fields, R, S, 3, device=t.device) if with_colour else None
+        if with_background:
+            self._background_densities(origins, dirs, t, sigmas, colours)
+        object_samples = []
+        for k, span in enumerate(spans):
+            if span is None:
+                object_samples.append(None)
+                continue
+            object_samples.append(self._object_densities(k, span, o_obj[k], d_obj[k], t, norms, sigmas, colours))
+        out = composite(t, norms, sigmas, colours)
+        out["object_samples"] = object_samples
+        out["t"] = t
+        return out
+
+    def _sample_depths(self, origins, dirs, frames, counts, depth_hint, generator, jitter, with_objects):
+        """The rays' sorted sample depths t (R, S): stratified over the background box, around
+        ``depth_hint`` and over each object's box (in its frame at the ray's frame; a ray that
+        misses a box gets that box's samples at the background's far end). Also returns, per
+        object, (t_near, t_far, hit) (R,) each of its box, or None where no ray meets it (one
+        per object when ``with_objects``, else none), and the rays in every object's frame
+        (origins, dirs) (K, R, 3) each."""
         bg = self.background
         tn_b, tf_b, hit_b = ray_box_intersection(origins, dirs, bg.lo, bg.hi)
         tf_b = torch.where(hit_b, tf_b, tn_b + 1e-3)
@@ -142,61 +169,78 @@ class DecomposedScene(nn.Module):
             tk = stratified_samples(tn, torch.where(hit, tf, tn + 1e-3), counts.object, generator, jitter)
             sets.append(torch.where(hit[:, None], tk, tf_b[:, None]))
         t, _ = torch.sort(torch.cat(sets, -1), -1)
+        return t, spans, o_obj, d_obj
+
+    def _background_densities(self, origins, dirs, t, sigmas, colours) -> None:
+        """Write the background's densities (and colours, unless ``colours`` is None) at the
+        samples ``t`` (R, S) into ``sigmas[0]`` (R, S) and ``colours[0]`` (R, S, 3)."""
+        bg = self.background
+        x = (origins[:, None] + t[..., None] * dirs[:, None]).reshape(-1, 3)
+        # a sample at the depth of the next one has a zero-length interval: whatever its
+        # density, its opacity is exactly 0 and no gradient reaches it. A ray that misses an
+        # object's box has all of that box's samples at the background's far end (often half
+        # of a training batch's samples), so they are skipped
+        spaced = torch.cat([t[:, 1:] > t[:, :-1], torch.ones_like(t[:, :1], dtype=torch.bool)], -1)
+        inside = bg.inside(x) & spaced.reshape(-1)
+        idx = inside.nonzero()[:, 0]
+        if len(idx):
+            s_b, c_b = bg(x[idx])
+            sigmas[0].view(-1)[idx] = s_b
+            if colours is not None:
+                colours[0].view(-1, 3)[idx] = c_b
+
+    def _object_densities(self, k, span, o_obj, d_obj, t, norms, sigmas, colours):
+        """Write object k's densities (and colours) at its samples into ``sigmas[k + 1]`` and
+        ``colours[k + 1]``; ``span`` = its box's (t_near, t_far, hit) (R,) each, ``o_obj``,
+        ``d_obj`` (R, 3) the rays in its frame. Returns its samples' (ray index, t, density,
+        object-frame point, sample index, interval) (see ``render``), or None if none."""
+        obj = self.objects[k]
         S = t.shape[1]
-        n_fields = 1 + len(self.objects)
-        sigmas = torch.zeros(n_fields, R, S, device=t.device)
-        colours = torch.zeros(n_fields, R, S, 3, device=t.device) if with_colour else None
-        if with_background:
-            x = (origins[:, None] + t[..., None] * dirs[:, None]).reshape(-1, 3)
-            # a sample at the depth of the next one has a zero-length interval: whatever its
-            # density, its opacity is exactly 0 and no gradient reaches it. A ray that misses
-            # an object's box has all of that box's samples at the background's far end
-            # (half of a training batch's samples on the default scene), so they are skipped
-            spaced = torch.cat([t[:, 1:] > t[:, :-1], torch.ones_like(t[:, :1], dtype=torch.bool)], -1)
-            inside = bg.inside(x) & spaced.reshape(-1)
-            idx = inside.nonzero()[:, 0]
-            if len(idx):
-                s_b, c_b = bg(x[idx])
-                sigmas[0].view(-1)[idx] = s_b
-                if with_colour:
-                    colours[0].view(-1, 3)[idx] = c_b
-        object_samples = []
-        for k, obj in enumerate(active):
-            if spans[k] is None:
-                object_samples.append(None)
-                continue
-            tn, tf, hit = spans[k]
-            inside = hit[:, None] & (t >= tn[:, None]) & (t <= tf[:, None])
-            # the samples are addressed by their flat index ray * S + sample: gathers and
-            # scatters with one index tensor cost a fraction of those with two
-            flat = inside.view(-1).nonzero()[:, 0]
+        tn, tf, hit = span
+        inside = hit[:, None] & (t >= tn[:, None]) & (t <= tf[:, None])
+        # the samples are addressed by their flat index ray * S + sample: gathers and
+        # scatters with one index tensor cost a fraction of those with two
+        flat = inside.view(-1).nonzero()[:, 0]
+        if len(flat) == 0:
+            return None
+        t_i = t.view(-1)[flat]
+        ray_i = torch.div(flat, S, rounding_mode="floor")
+        xo = o_obj[ray_i] + t_i[:, None] * d_obj[ray_i]
+        if self.occupancy is not None:
+            state = self._occupancy_at(k, xo)
+            interior = state == 2
+            sigmas[k + 1].view(-1)[flat[interior]] = 1.0 / obj.beta()
+            band = (state == 1).nonzero()[:, 0]
+            flat, ray_i, t_i, xo = flat[band], ray_i[band], t_i[band], xo[band]
             if len(flat) == 0:
-                object_samples.append(None)
-                continue
-            t_i = t.view(-1)[flat]
-            ray_i = torch.div(flat, S, rounding_mode="floor")
-            xo = o_obj[k][ray_i] + t_i[:, None] * d_obj[k][ray_i]
-            if self.occupancy is not None:
-                state = self._occupancy_at(k, xo)
-                interior = state == 2
-                sigmas[k + 1].view(-1)[flat[interior]] = 1.0 / obj.beta()
-                band = (state == 1).nonzero()[:, 0]
-                flat, ray_i, t_i, xo = flat[band], ray_i[band], t_i[band], xo[band]
-                if len(flat) == 0:
-                    object_samples.append(None)
-                    continue
-            samp_i = flat - ray_i * S
-            if with_colour:
-                d_k = d_obj[k][ray_i]
-                _, s_k, c_k = obj(xo, d_k / d_k.norm(dim=-1, keepdim=True))
-                colours[k + 1].view(-1, 3)[flat] = c_k
-            else:
-                s_k = obj.density(xo)
-            sigmas[k + 1].view(-1)[flat] = s_k
-            t_next = torch.cat([t[:, 1:], t[:, -1:]], -1).view(-1)[flat]
-            interval = (torch.minimum(t_next, tf[ray_i]) - t_i).clamp_min(0) * norms[ray_i]
-            object_samples.append((ray_i, t_i, s_k, xo, samp_i, interval))
-        out = composite(t, norms, sigmas, colours)
-        out["object_samples"] = object_samples
-        out["t"] = t
-        return out
+                return None
+        samp_i = flat - ray_i * S
+        if colours is not None:
+            d_k = d_obj[ray_i]
+            _, s_k, c_k = obj(xo, d_k / d_k.norm(dim=-1, keepdim=True))
+            colours[k + 1].view(-1, 3)[flat] = c_k
+        else:
+            s_k = obj.density(xo)
+        sigmas[k + 1].view(-1)[flat] = s_k
+        t_next = torch.cat([t[:, 1:], t[:, -1:]], -1).view(-1)[flat]
+        interval = (torch.minimum(t_next, tf[ray_i]) - t_i).clamp_min(0) * norms[ray_i]
+        return ray_i, t_i, s_k, xo, samp_i, interval
+
+
+def build_scene(p, bg_box, object_boxes, T_init: torch.Tensor, twist_index: torch.Tensor | None = None,
+                mean_gauge: torch.Tensor | None = None) -> DecomposedScene:
+    """A new scene of the fields ``p.background_field`` over the world box ``bg_box`` (lo, hi
+    (3,) metres) and ``p.object_field`` over each object's box ``object_boxes`` [(lo, hi)] in
+    its own frame; T_init (K, F, 4, 4), ``twist_index`` and ``mean_gauge`` as DecomposedScene's."""
+    background = BackgroundField(bg_box[0], bg_box[1], p.background_field)
+    objects = [ObjectSDF(lo, hi, p.object_field) for lo, hi in object_boxes]
+    return DecomposedScene(background, objects, T_init, twist_index, mean_gauge)
+
+
+def pose_gauges(twist_index: torch.Tensor, min_share: float) -> torch.Tensor:
+    """(K,) bool: the objects whose frame-0 twist is shared by fewer than ``min_share`` of the
+    F frames (``twist_index`` (K, F)). Holding frame 0's pose pins the shape to those frames'
+    data only; when they are few (an object pushed from early on), the other frames pull the
+    shape off them and every later pose inherits the offset, so such an object is centred on
+    the mean of its twists instead (DecomposedScene)."""
+    return (twist_index == 0).float().mean(1) < min_share

@@ -8,7 +8,7 @@ of that hull only what lies below a measured surface point of the object itself 
 column of the frame that measured it), at least ``margin_m`` inside that region and above the
 support plane: the unseen inside of an object resting on a table, not the shadow beside it.
 
-Units: metres. Object frames as in ``decomposed_scene``: x_world = T_world_object x_object.
+Units: metres. Object frames as in ``stages.neural.scene``: x_world = T_world_object x_object.
 """
 
 from __future__ import annotations
