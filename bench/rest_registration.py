@@ -1,12 +1,13 @@
 """How far `pose_init`'s track is from the truth at each rest, and what each ingredient of the
 rest registration is worth.
 
-    .venv/bin/python bench/rest_registration.py [--without KEY=VALUE ...] [--store artifacts] [ARGS for poke run ...]
+    .venv/bin/python bench/rest_registration.py [--without KEY=VALUE ...] [--store artifacts]
+                                                [ARGS for poke run ...]
 
 Brings the default (or the variant ARGS name) up to `pose_init` only, then once more per
 `--without` setting, each given alone on top of ARGS (a `pose_init.rest_registration.` key may
 be given without that prefix). The default list takes out, one at a time, what
-`stages/rest_registration.py` names as what makes a rest's registration accurate: the averaged
+`stages/tracking/rest_registration.py` names as what makes a rest's registration accurate: the averaged
 depth (`view_frames=1`), the visibility test (`visible_tolerance_m=0`), the turned starts
 (`yaw_starts_deg=[0]`), the radii down to 2.5 mm (the 15 / 7.5 / 3.75 mm of before), and the
 registration itself (`enabled=false`: the chained track alone).
@@ -15,7 +16,7 @@ For each run and object (a track matched to the simulated object nearest its fir
 origin), the rotation (deg) and translation (cm) errors as `evaluate` defines them (relative
 to the first kept frame, over the kept frames): mean and max over all frames, and the mean
 over each rest segment after the first. It reads the simulator's ground truth: it is an
-evaluation, not a stage. Writes `bench/out/rest_registration.md` and `.json`.
+evaluation, not a stage. Writes `bench/out/rest_registration` (.md and .json).
 """
 
 from __future__ import annotations
@@ -45,8 +46,10 @@ def match_objects(tracks: dict, gt_frames: list[dict], first: int) -> dict:
     """Track id -> the simulated object whose true position at frame ``first`` is nearest the
     track's origin there (the first mask's centroid)."""
     truth = gt_frames[first]["T_world_object"]
-    return {k: min(truth, key=lambda name: np.linalg.norm(np.asarray(truth[name])[:3, 3] - np.asarray(T[first])[:3, 3]))
-            for k, T in tracks.items()}
+    def distance(name: str, T) -> float:
+        return float(np.linalg.norm(np.asarray(truth[name])[:3, 3] - np.asarray(T[first])[:3, 3]))
+
+    return {k: min(truth, key=lambda name: distance(name, T)) for k, T in tracks.items()}
 
 
 def track_errors(store: Path, extra: list[str]) -> dict:
@@ -72,22 +75,24 @@ def track_errors(store: Path, extra: list[str]) -> dict:
             rests.append({"frames": [seg[0], seg[-1]], "rot_deg": round(float(rot[ii].mean()), 3),
                           "trans_cm": round(float(trans[ii].mean()), 3)})
         outcomes = [r["outcome"] for r in manifest["metrics"]["objects"].get(str(k), {}).get("rest_segments", [])]
-        out["objects"][name] = {"track": k, "rot_mean_deg": round(float(rot.mean()), 3), "rot_max_deg": round(float(rot.max()), 3),
-                                "trans_mean_cm": round(float(trans.mean()), 3), "trans_max_cm": round(float(trans.max()), 3),
-                                "rests": rests, "outcomes": outcomes}
+        out["objects"][name] = {"track": k, "rot_mean_deg": round(float(rot.mean()), 3),
+                                "rot_max_deg": round(float(rot.max()), 3),
+                                "trans_mean_cm": round(float(trans.mean()), 3),
+                                "trans_max_cm": round(float(trans.max()), 3), "rests": rests, "outcomes": outcomes}
     return out
 
 
 def table(runs: dict[str, dict]) -> list[str]:
     names = list(next(iter(runs.values()))["objects"])
-    lines = ["| run | pose_init | " + " | ".join(f"{n}: rot. mean / max (°); trans. mean / max (cm); per rest (°)" for n in names) + " |",
-             "|---|---|" + "---|" * len(names)]
+    heads = [f"{n}: rot. mean / max (°); trans. mean / max (cm); per rest (°)" for n in names]
+    lines = ["| run | pose_init | " + " | ".join(heads) + " |", "|---|---|" + "---|" * len(names)]
     for label, r in runs.items():
         cells = []
         for n in names:
             o = r["objects"].get(n)
-            cells.append("—" if o is None else f"{o['rot_mean_deg']:.3f} / {o['rot_max_deg']:.2f}; {o['trans_mean_cm']:.3f} / "
-                         f"{o['trans_max_cm']:.3f}; " + " ".join(f"{x['rot_deg']:.2f}" for x in o["rests"]))
+            cells.append("—" if o is None else f"{o['rot_mean_deg']:.3f} / {o['rot_max_deg']:.2f}; "
+                         f"{o['trans_mean_cm']:.3f} / {o['trans_max_cm']:.3f}; "
+                         + " ".join(f"{x['rot_deg']:.2f}" for x in o["rests"]))
         lines.append(f"| {label} | {r['pose_init']} | " + " | ".join(cells) + " |")
     return lines
 
@@ -95,7 +100,8 @@ def table(runs: dict[str, dict]) -> list[str]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--without", nargs="*", default=list(WITHOUT),
-                    help="settings run one at a time beside the default (KEY=VALUE; the rest_registration prefix may be left out)")
+                    help="settings run one at a time beside the default "
+                         "(KEY=VALUE; the rest_registration prefix may be left out)")
     ap.add_argument("--store", default="artifacts")
     ap.add_argument("--out", default=str(REPO / "bench" / "out" / "rest_registration"))
     args, extra = ap.parse_known_args()
@@ -108,8 +114,8 @@ def main() -> None:
         print(table(runs)[-1], flush=True)
     lines = ["# The initial track at the rests (`bench/rest_registration.py`)", "",
              "Errors relative to the first kept frame, over the kept frames, as `evaluate`'s; per rest: the mean "
-             "rotation error over each rest segment after the first. Each row below the default changes one setting.", "",
-             *table(runs)]
+             "rotation error over each rest segment after the first. Each row below the default changes one "
+             "setting.", "", *table(runs)]
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.with_suffix(".md").write_text("\n".join(lines) + "\n")

@@ -5,9 +5,9 @@
 For each seed it runs `poke run evaluate -s reconstruct.seed=<seed>` (the same recording,
 masks and initial poses: only `reconstruct` and what follows it run per seed; seed 0 is the
 default's own version) and writes
-- `bench/out/seed_spread.md`: per object and metric, the value at each seed, their mean and
-  range, and the issue's target; per seed, how many of the per-object targets it meets;
-- `bench/out/seed_spread.json`: the same numbers.
+- `bench/out/seed_spread` (Markdown): per object and metric, the value at each seed, their mean
+  and range, and the issue's target; per seed, how many of the per-object targets it meets;
+- `bench/out/seed_spread` (JSON): the same numbers.
 A target met at one seed and missed at another is within the training's own spread. Per
 seed it also counts the figures that beat `init` (`metrics.init`: the four pose figures and
 the mask IoU of each object, the issue's "each better than init").
@@ -19,8 +19,7 @@ import argparse
 import json
 from pathlib import Path
 
-from ablation import poke
-from poke_runs import run_versions
+from poke_runs import poke, run_versions
 
 REPO = Path(__file__).resolve().parents[1]
 # the reconstruction issue's per-object targets: metric -> (bound, "<=" or ">=")
@@ -51,8 +50,8 @@ def seed_metrics(store: Path, seed: int, extra: list[str]) -> dict:
     """Bring the default at this seed up to date; its evaluate version and per-object metrics."""
     versions = run_versions(poke("run", "evaluate", "-s", f"reconstruct.seed={seed}", "--store", str(store), *extra))
     ev = json.loads(poke("show", f"evaluate@{versions['evaluate']}", "--json", "--store", str(store)))
-    return {"evaluate": versions["evaluate"], "reconstruct": versions["reconstruct"], "objects": ev["metrics"]["objects"],
-            "init": ev["metrics"]["init"]["objects"]}
+    return {"evaluate": versions["evaluate"], "reconstruct": versions["reconstruct"],
+            "objects": ev["metrics"]["objects"], "init": ev["metrics"]["init"]["objects"]}
 
 
 def spread_table(results: dict[int, dict]) -> str:
@@ -90,8 +89,9 @@ def main() -> int:
         print(f"seed_spread: seed {seed}", flush=True)
         results[seed] = seed_metrics(args.store, seed, extra)
     table = spread_table(results)
-    (args.out / "seed_spread.md").write_text(table)
-    (args.out / "seed_spread.json").write_text(json.dumps({str(s): r for s, r in results.items()}, indent=1))
+    out = args.out / "seed_spread"
+    out.with_suffix(".md").write_text(table)
+    out.with_suffix(".json").write_text(json.dumps({str(s): r for s, r in results.items()}, indent=1))
     print(table)
     return 0
 

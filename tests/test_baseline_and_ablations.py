@@ -1,4 +1,4 @@
-"""The MaskFusion-like baseline's TSDF fusion on a synthetic sphere, and the ablation variants."""
+"""The MaskFusion-like baseline's TSDF fusion on a synthetic sphere, the ablation variants and their table."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from conftest import POKE_CMD, REPO
-from stages.baseline_tsdf import BaselineTSDFParams, fuse_object
+from stages.baselines.maskfusion import BaselineTSDFParams, fuse_object
 from stages.geometry.transforms import make_transform, rotation_about_z
 
 
@@ -76,8 +76,33 @@ def test_ablation_variants_change_only_the_reconstruction():
                 "no_fg_sampling": {"reconstruct.sampling"},
                 "no_stagewise": {"reconstruct.schedule.background_iterations", "reconstruct.schedule.object_iterations",
                                  "reconstruct.schedule.joint_iterations", "reconstruct.schedule.freeze_poses_first"},
-                "no_rest_prior": {"reconstruct.losses.rest_rotation_prior", "reconstruct.losses.rest_translation_prior"}}
+                "no_rest_prior": {"reconstruct.losses.rest_rotation_prior",
+                                  "reconstruct.losses.rest_translation_prior"}}
     for variant, keys in expected.items():
         cfg = _flat(_config("-c", f"configs/ablations/{variant}.yaml"))
         changed = {k for k in set(full) | set(cfg) if full.get(k) != cfg.get(k)}
         assert changed == keys, variant
+
+
+def test_the_ablation_table_has_table_iii_shape_with_deltas_against_full(monkeypatch):
+    monkeypatch.syspath_prepend(str(REPO / "bench"))
+    from ablation import table_iii
+
+    metrics = {
+        "full": {"cat": {"rot_mean_deg": 2.5, "trans_mean_cm": 0.3, "fscore": 0.95, "chamfer": 0.04},
+                 "duck": {"rot_mean_deg": 1.2, "trans_mean_cm": 0.25, "fscore": 0.9}},
+        "no_sparsity": {"cat": {"rot_mean_deg": 2.75, "trans_mean_cm": 0.296, "fscore": 0.9},
+                        "duck": {"rot_mean_deg": 1.2, "trans_mean_cm": 0.3, "fscore": None}},
+        "no_rest_prior": {"cat": {"rot_mean_deg": 4.0, "trans_mean_cm": 0.5, "fscore": 0.952}},
+    }
+    head, sep, *rows = table_iii(metrics)
+    assert head == ("| variant | cat: rot. mean (°) | cat: trans. mean (cm) | cat: F-score | duck: rot. mean (°) "
+                    "| duck: trans. mean (cm) | duck: F-score |")
+    assert sep == "|---|" + "---|" * 6
+    assert [r.split(" | ")[0] for r in rows] == ["| full", "| no_sparsity", "| no_rest_prior"]
+    # the baseline's row has no deltas; the others have theirs, signed, to 3 decimals
+    assert rows[0] == "| full | 2.500 | 0.300 | 0.950 | 1.200 | 0.250 | 0.900 |"
+    assert rows[1] == ("| no_sparsity | 2.750 (+0.250) | 0.296 (-0.004) | 0.900 (-0.050) | 1.200 (+0.000) "
+                       "| 0.300 (+0.050) | — |")
+    # an object a variant has no figures for reads as missing
+    assert rows[2] == "| no_rest_prior | 4.000 (+1.500) | 0.500 (+0.200) | 0.952 (+0.002) | — | — | — |"

@@ -115,7 +115,8 @@ def test_plane_and_clusters_from_a_synthetic_depth_image():
 
 def test_bev_box_of_a_rotated_rectangle():
     R = _rot(0.3)
-    pts = np.c_[(R @ np.c_[np.random.default_rng(0).uniform([-0.05, -0.02], [0.05, 0.02], (500, 2))].T).T, np.zeros(500)]
+    flat = np.random.default_rng(0).uniform([-0.05, -0.02], [0.05, 0.02], (500, 2))
+    pts = np.c_[(R @ np.c_[flat].T).T, np.zeros(500)]
     box = bev_box(pts)
     sides = sorted(np.linalg.norm(box - np.roll(box, 1, axis=0), axis=1))
     assert sides[2] == pytest.approx(0.1, abs=0.004) and sides[0] == pytest.approx(0.04, abs=0.004)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from stages.frames import select_frames
+from stages.perception.frame_selection import select_frames
 from stages.geometry.transforms import make_transform, rotation_about_z
 from stages.perception.motion_masks import clean_mask, moving_mask, poke_windows
 from stages.evaluation.pose_metrics import accumulated_iou, relative_pose_errors
@@ -84,7 +84,8 @@ def test_relative_pose_errors_ignore_where_each_side_puts_its_origin():
 
 
 def test_pose_errors_in_view_are_summarised_over_the_frames_that_show_the_object():
-    from stages.evaluate import in_view_frames, out_of_view_spans, pose_error_summary
+    from stages.evaluation.plots import out_of_view_spans
+    from stages.evaluation.pose_errors import in_view_frames, pose_error_summary
 
     # an object seen whole, then pushed out of the image: 1000 px, then 300, 40, 0
     view = in_view_frames([900, 1000, 700, 300, 40, 0], 0.5)
@@ -106,7 +107,7 @@ def test_pose_errors_in_view_are_summarised_over_the_frames_that_show_the_object
 
 
 def test_pose_errors_are_split_into_the_frames_the_object_moves_in_and_the_rest():
-    from stages.evaluate import moving_frames, pose_error_summary
+    from stages.evaluation.pose_errors import moving_frames, pose_error_summary
 
     # at rest, a push turning it 2 deg a frame over frames 3-5, at rest again; a 0.01 deg
     # wobble at frame 8 is no motion
@@ -311,13 +312,14 @@ def test_a_pruned_proposal_gets_no_mask_of_its_own_motion():
               {"proposal": 1, "phase": "pruned", "stamp_ns": 21},
               {"proposal": 2, "phase": "start", "stamp_ns": 30}, {"proposal": 2, "phase": "end", "stamp_ns": 40}]
     windows, immovable = poke_windows(events), pruned_proposals(events)
-    assert [labels_own_motion(poked_proposal(windows, t), immovable) for t in (5, 15, 25, 35)] == [False, False, False, True]
+    own = [labels_own_motion(poked_proposal(windows, t), immovable) for t in (5, 15, 25, 35)]
+    assert own == [False, False, False, True]
 
 
 def test_a_tipped_object_is_registered_to_its_depth_from_a_coarse_radius_down():
     import trimesh
 
-    from stages.pose_init import register_to_depth
+    from stages.tracking.initial_tracks import register_to_depth
 
     # a teddy-sized, uneven shape (two boxes) that has tipped 10 deg about a bottom edge since
     # its model was placed: the points at its tips moved about 1.5 cm
@@ -325,7 +327,8 @@ def test_a_tipped_object_is_registered_to_its_depth_from_a_coarse_radius_down():
              trimesh.creation.box(extents=[0.04, 0.04, 0.04], transform=make_transform(None, [0.0, 0.0, 0.06]))]
     model = trimesh.sample.sample_surface(trimesh.util.concatenate(parts), 4000, seed=1)[0]
     pivot = np.array([0.03, 0.0, -0.04])
-    R = make_transform(np.array([[np.cos(0.175), 0, np.sin(0.175)], [0, 1, 0], [-np.sin(0.175), 0, np.cos(0.175)]]), None)[:3, :3]
+    c, s = np.cos(0.175), np.sin(0.175)
+    R = make_transform(np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]]), None)[:3, :3]
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = R, pivot - R @ pivot
     seen = model[model[:, 0] > -0.01]  # the camera sees one side

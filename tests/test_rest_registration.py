@@ -1,4 +1,5 @@
-"""Re-registration of resting objects (stages/rest_registration.py) on synthetic point clouds and one recorded case (tests/data)."""
+"""Re-registration of resting objects (stages/tracking/rest_registration.py) on synthetic point
+clouds and recorded cases (tests/data)."""
 
 from __future__ import annotations
 
@@ -9,8 +10,8 @@ import pytest
 import trimesh
 
 from stages.geometry.transforms import make_transform, rotation_about_z, rotation_angle, transform_points
-from stages.tracking.rest_registration import (RestRegistrationParams, RestView, apply_corrections, evenly_spaced, mean_depth,
-                                      register_rest_segments, rest_segments)
+from stages.tracking.rest_registration import (RestRegistrationParams, RestView, apply_corrections, evenly_spaced,
+                                               mean_depth, register_rest_segments, rest_segments)
 
 
 def l_block_points(count: int = 4000, seed: int = 0) -> np.ndarray:
@@ -53,7 +54,8 @@ def scene():
 
 
 def test_rest_segments_are_runs_of_one_pose():
-    T = [np.eye(4)] * 6 + [make_transform(None, [0.01 * i, 0, 0]) for i in range(1, 4)] + [make_transform(None, [0.1, 0, 0])] * 5
+    T = ([np.eye(4)] * 6 + [make_transform(None, [0.01 * i, 0, 0]) for i in range(1, 4)]
+         + [make_transform(None, [0.1, 0, 0])] * 5)
     kept = [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13]
     assert rest_segments(np.array(T), kept, 5) == [[0, 1, 2, 3, 4, 5], [9, 10, 11, 12, 13]]
     # frames that were not kept do not break a run, and short runs are no segments
@@ -164,7 +166,8 @@ def test_an_unregistered_segment_falls_back_on_the_table(scene):
         # the chain's yaw error (6 deg) stays, its tilt is gone, and the centroid is back at its height
         err = result.track[t][:3, :3].T @ truth[t][:3, :3]
         assert np.degrees(rotation_angle(err)) == pytest.approx(6.0, abs=0.01)
-        assert abs(transform_points(result.track[t], centroid[None])[0][2] - transform_points(truth[t], centroid[None])[0][2]) < 1e-9
+        height = transform_points(result.track[t], centroid[None])[0][2]
+        assert abs(height - transform_points(truth[t], centroid[None])[0][2]) < 1e-9
     assert np.abs(result.track[5] - tipped[5]).max() < 1e-12  # the first segment is the reference
     # without a table normal, or beyond max_tilt_deg (a topple), the pose is left as it was
     for kwargs, params in (({}, RestRegistrationParams(min_points=10_000)),
@@ -236,7 +239,8 @@ def rendered_view(mesh: trimesh.Trimesh, T_world_object: np.ndarray):
     placed = mesh.copy()
     placed.apply_transform(T_world_object)
     v, u = np.mgrid[0:h, 0:w]
-    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones((h, w))], -1).reshape(-1, 3) @ T_wc[:3, :3].T
+    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones((h, w))], -1).reshape(-1, 3)
+    rays = rays @ T_wc[:3, :3].T
     hits, ray, _ = placed.ray.intersects_location(np.repeat(eye[None], len(rays), 0), rays, multiple_hits=False)
     depth = np.full(h * w, np.nan)
     depth[ray] = (hits - eye) @ z
@@ -253,8 +257,9 @@ def test_the_fit_counts_only_the_model_points_the_view_shows():
     # a roundish object (an ellipsoid with a block on one end) modelled all round, seen from
     # one side: without the visibility test most of the model has no match, and a perfect fit
     # reads as a poor one (an inlier share under min_fitness, 0.4)
-    mesh = trimesh.util.concatenate([trimesh.creation.icosphere(subdivisions=4).apply_scale([0.05, 0.03, 0.025]),
-                                     trimesh.creation.box(extents=[0.03, 0.02, 0.02]).apply_translation([0.03, 0, 0.025])])
+    body = trimesh.creation.icosphere(subdivisions=4).apply_scale([0.05, 0.03, 0.025])
+    handle = trimesh.creation.box(extents=[0.03, 0.02, 0.02]).apply_translation([0.03, 0, 0.025])
+    mesh = trimesh.util.concatenate([body, handle])
     model = np.asarray(trimesh.sample.sample_surface(mesh, 3000, seed=0)[0])
     truth = make_transform(rotation_about_z(np.radians(40.0)), [0.0, 0.0, 0.025])
     view = rendered_view(mesh, truth)
@@ -282,8 +287,9 @@ def test_a_turned_start_finds_the_basin_the_predicted_pose_misses():
     depth = data["depth_dmm"].astype(float) / 1e4
     depth[depth == 0] = np.nan
     cam = PinholeCamera(data["K"], depth.shape[1], depth.shape[0])
+    T_cam_world = data["T_cam_world"]
     view = RestView(data["target"].astype(float),
-                    lambda points_w, tol: visible_in_depth(cam, transform_points(data["T_cam_world"], points_w), depth, tol))
+                    lambda points_w, tol: visible_in_depth(cam, transform_points(T_cam_world, points_w), depth, tol))
     source, C_true = data["source"].astype(float), data["C_true"]
     off = lambda C: np.degrees(rotation_angle(C[:3, :3] @ C_true[:3, :3].T))  # noqa: E731
     p = RestRegistrationParams()

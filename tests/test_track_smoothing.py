@@ -15,7 +15,8 @@ def _pose(yaw_deg: float, x: float) -> np.ndarray:
 def test_the_average_of_poses_symmetric_about_one_is_that_pose_whatever_the_quaternion_signs():
     centre = make_transform(quat_to_matrix(np.array([0.3, -0.2, 0.5, 0.78]) / np.linalg.norm([0.3, -0.2, 0.5, 0.78])),
                             np.array([0.1, 0.2, 0.3]))
-    turns = [make_transform(rotation_about_z(np.radians(a)), np.array([d, 0.0, 0.0])) for a, d in ((3, 0.01), (-3, -0.01))]
+    turns = [make_transform(rotation_about_z(np.radians(a)), np.array([d, 0.0, 0.0]))
+             for a, d in ((3, 0.01), (-3, -0.01))]
     T = np.stack([centre @ turns[0], centre, centre @ turns[1]])
     avg = average_pose(T, reference=1)
     assert np.degrees(rotation_angle(avg[:3, :3].T @ centre[:3, :3])) < 1e-6
@@ -42,7 +43,8 @@ def test_smoothing_cuts_a_moving_objects_step_noise_and_leaves_rests_and_dropped
     out = smooth_motion_frames(track, kept, half_window=2, min_rest_frames=5)
 
     def yaw_errors(tr):
-        return np.array([np.degrees(rotation_angle(tr[t, :3, :3].T @ _pose(true_yaw[t], 0)[:3, :3])) for t in range(10, 40)])
+        return np.array([np.degrees(rotation_angle(tr[t, :3, :3].T @ _pose(true_yaw[t], 0)[:3, :3]))
+                         for t in range(10, 40)])
 
     before, after = yaw_errors(track), yaw_errors(out)
     assert after.mean() < 0.5 * before.mean()

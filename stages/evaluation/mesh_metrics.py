@@ -1,6 +1,5 @@
-"""Mesh quality metrics, defined as in the paper's official code (DESIGN.md, "Evaluation
-definitions"): Chamfer distance, F-score and normal consistency between an estimated and a
-ground-truth mesh.
+"""Mesh quality metrics, defined as in the paper's official code (``docs/metrics.md``): Chamfer
+distance, F-score and normal consistency between an estimated and a ground-truth mesh.
 
 Units: metres. Both meshes must already be in a common frame; nothing here fits an alignment.
 """

@@ -1,4 +1,4 @@
-"""Evaluation metrics, defined as in the paper's official code (see DESIGN.md)."""
+"""Pose and mask metrics, defined as in the paper's official code (see ``docs/metrics.md``)."""
 
 from __future__ import annotations
 

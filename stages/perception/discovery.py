@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from pipeline.params import non_negative, param, positive, share
 from stages.geometry.camera import PinholeCamera
 from stages.geometry.transforms import rotation_angle, transform_points
 from stages.perception.optical_flow import FlowParams, dis_flow
@@ -20,28 +21,28 @@ from stages.geometry.registration import icp, ransac_rigid, scene_flow_correspon
 
 @dataclass
 class ProposalParams:
-    plane_distance_m: float = 0.006
-    plane_iterations: int = 1000
-    min_height_m: float = 0.008  # points this far above the plane may belong to objects
-    max_height_m: float = 0.35
-    region_min: tuple[float, float] = (0.25, -0.4)  # bird's-eye-view search region (world x, y)
-    region_max: tuple[float, float] = (0.85, 0.4)
-    voxel_m: float = 0.003
-    dbscan_eps_m: float = 0.012
-    dbscan_min_points: int = 8
-    min_cluster_points: int = 60
-    seed: int = 0
+    plane_distance_m: float = positive(0.006)  # RANSAC inlier distance to the table plane (m)
+    plane_iterations: int = positive(1000)  # RANSAC iterations of the plane fit
+    min_height_m: float = non_negative(0.008)  # points this far above the plane may belong to objects
+    max_height_m: float = positive(0.35)  # points higher above the plane are not objects (m)
+    region_min: tuple[float, float] = param((0.25, -0.4))  # bird's-eye-view search region (world x, y, m)
+    region_max: tuple[float, float] = param((0.85, 0.4))
+    voxel_m: float = positive(0.003)
+    dbscan_eps_m: float = positive(0.012)  # DBSCAN neighbourhood radius (m)
+    dbscan_min_points: int = positive(8)  # DBSCAN core point: this many neighbours
+    min_cluster_points: int = non_negative(60)  # smaller clusters are not proposals
+    seed: int = non_negative(0)  # open3d's random seed for the plane's RANSAC
 
 
 @dataclass
 class TrackParams:
     flow: FlowParams = field(default_factory=FlowParams)
-    flow_threshold_px: float = 1.0  # foreground: flow norm above this
-    min_moving_pixels: int = 40
-    static_overlap: float = 0.8  # this share of the points still in place after the poke: not moved
-    ransac_threshold_m: float = 0.01
-    icp_distance_m: float = 0.01
-    mask_dilation_px: int = 6
+    flow_threshold_px: float = non_negative(1.0)  # foreground: flow norm above this (pixels)
+    min_moving_pixels: int = non_negative(40)  # fewer foreground pixels in a frame pair: no step
+    static_overlap: float = share(0.8)  # this share of the points still in place after the poke: not moved
+    ransac_threshold_m: float = positive(0.01)  # RANSAC inlier distance of the rigid fit (m)
+    icp_distance_m: float = positive(0.01)  # ICP correspondence radius of the final refinement (m)
+    mask_dilation_px: int = non_negative(6)  # the proposal's projected mask is grown by this (pixels)
 
 
 @dataclass
@@ -220,7 +221,8 @@ def track_proposal(proposal: Proposal, frames: list[TrackFrame], camera: Pinhole
             continue
         pa, pb = scene_flow_correspondences(camera, a.depth, b.depth, flow, fg)
         pa_w, pb_w = transform_points(T_world_cam, pa), transform_points(T_world_cam, pb)
-        keep = _on_object(pa_w, a.tool_xyz, plane, top, tool_radius) & _on_object(pb_w, b.tool_xyz, plane, top, tool_radius)
+        keep = (_on_object(pa_w, a.tool_xyz, plane, top, tool_radius)
+                & _on_object(pb_w, b.tool_xyz, plane, top, tool_radius))
         pa_w, pb_w = pa_w[keep], pb_w[keep]
         if len(pa_w) < 30:
             continue
@@ -266,7 +268,8 @@ def _on_object(points: np.ndarray, tool_xyz, plane: Plane, top: float, tool_radi
     return ok
 
 
-def _above(depth: np.ndarray, camera: PinholeCamera, T_world_cam: np.ndarray, plane: Plane, height: float) -> np.ndarray:
+def _above(depth: np.ndarray, camera: PinholeCamera, T_world_cam: np.ndarray, plane: Plane,
+           height: float) -> np.ndarray:
     """Pixels (H, W) bool whose 3D point is higher than ``height`` above the plane (the arm)."""
     pts, uv = world_points(depth, camera, T_world_cam)
     high = plane.height(pts) > height

@@ -29,7 +29,8 @@ def draw_proposals(rgb: np.ndarray, proposals, camera: PinholeCamera, T_world_ca
             uv = _project(ring, camera, T_world_cam)
             cv2.polylines(img, [uv.reshape(-1, 1, 2).astype(np.int32)], True, colour, 1, cv2.LINE_AA)
         c = _project(np.r_[pr.centre, pr.height_m][None], camera, T_world_cam)[0]
-        cv2.putText(img, str(pr.id), (int(c[0]) - 4, int(c[1]) - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.5, colour, 2, cv2.LINE_AA)
+        cv2.putText(img, str(pr.id), (int(c[0]) - 4, int(c[1]) - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.5, colour, 2,
+                    cv2.LINE_AA)
     if plane is not None:
         uv = _project(plane.corner_world[None], camera, T_world_cam)[0]
         cv2.circle(img, (int(uv[0]), int(uv[1])), 5, (255, 255, 0), 2)

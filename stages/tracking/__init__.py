@@ -1,1 +1,2 @@
-"""Per-frame object pose tracks: on-disk format, rest re-registration, smoothing."""
+"""Per-frame object pose tracks: the initial tracks (scene flow and ICP, chained), their on-disk
+format, rest re-registration, smoothing."""

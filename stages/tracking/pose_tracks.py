@@ -17,12 +17,13 @@ def write_pose_tracks(out: Path, tracks: dict[int, list[np.ndarray]], stamps_ns,
     out.mkdir(parents=True, exist_ok=True)
     data = {"frame": note, "objects": {}}
     for obj, poses in tracks.items():
-        data["objects"][str(obj)] = [{"index": t, "stamp_ns": int(stamps_ns[t]), "T_world_object": np.asarray(T).tolist()}
-                                     for t, T in enumerate(poses)]
+        data["objects"][str(obj)] = [{"index": t, "stamp_ns": int(stamps_ns[t]),
+                                      "T_world_object": np.asarray(T).tolist()} for t, T in enumerate(poses)]
         lines = []
         for t, T in enumerate(poses):
             pos, q = transform_to_pose(np.asarray(T))
-            lines.append(f"{stamps_ns[t] / 1e9:.9f} {pos[0]:.6f} {pos[1]:.6f} {pos[2]:.6f} {q[0]:.7f} {q[1]:.7f} {q[2]:.7f} {q[3]:.7f}")
+            lines.append(f"{stamps_ns[t] / 1e9:.9f} {pos[0]:.6f} {pos[1]:.6f} {pos[2]:.6f} "
+                         f"{q[0]:.7f} {q[1]:.7f} {q[2]:.7f} {q[3]:.7f}")
         (out / f"object_{obj}.tum").write_text("\n".join(lines) + "\n")
     (out / "poses.json").write_text(json.dumps(data))
 

@@ -4,12 +4,11 @@ A chained track (``pose_init``) drifts during each push: fast motion blurs the f
 steps undershoot the rotation. While an object rests, though, the camera sees it still and
 whole, and for many frames. So each rest segment after the first is registered by ICP: the
 object's points at its first rest (the caller's model, e.g. its proposal cluster from before
-any poke, re-measured on the first segment's averaged depth) against the scene points around
+any poke, measured again in the first segment's averaged depth) against the scene points around
 the object's predicted place, starting from the previous registered segment's correction
 (carried in the world frame). Each registered segment's points join the model.
 
-What makes a rest's registration accurate (the default scene's duck, turned 45-104 deg
-between its rests, and the cat, 29-158 deg; ``bench/rest_registration.py``):
+What makes a rest's registration accurate (``bench/rest_registration.py`` takes each out in turn):
 - the depth of up to ``view_frames`` of the segment's frames, averaged per pixel (the robot's
   pixels left out: the pusher may still cover the object as it lifts away), for the target
   and for the first segment's model: a Kinect-like sensor's noise (1-2 mm, in depth steps of
@@ -18,11 +17,10 @@ between its rests, and the cat, 29-158 deg; ``bench/rest_registration.py``):
   model's view) of the frames measured it, not half of them: the sensor drops a pixel beside a
   depth jump in most frames, and at half the averaged outline loses its last pixel wherever the
   object meets the table behind it but not where a turn has brought a face into view, a bias
-  that slid the default scene's box 1.5 mm along its long side at every later rest;
+  that slides a box along its long side at every later rest;
 - only the model points that the segment's depth would show at the current estimate take
   part (``visible_tolerance_m``): the side of the object turned away from the camera since
-  the model was seen otherwise pulls the visible points round (the duck's rests were left
-  3-5 deg under-turned);
+  the model was seen otherwise pulls the visible points round, leaving the rest under-turned;
 - ICP from ``icp_radii_m`` down to 2.5 mm, started at the carried pose and at turns of
   ``yaw_starts_deg`` about the table normal from it, the fit with the highest inlier share at
   the last radius kept: a roundish object's partial view has more than one basin in yaw.
@@ -44,44 +42,46 @@ from typing import Callable
 
 import numpy as np
 
-from stages.geometry.transforms import (invert, matrix_to_quat, matrix_to_rotvec, quat_to_matrix, rotation_angle, rotvec_to_matrix,
-                             transform_points)
+from pipeline.params import non_negative, param, positive, share
 from stages.geometry.registration import icp, translation_constraint, voxel_merge
+from stages.geometry.transforms import (invert, matrix_to_quat, matrix_to_rotvec, quat_to_matrix, rotation_angle,
+                                        rotvec_to_matrix, transform_points)
 
 
 @dataclass
 class RestRegistrationParams:
     enabled: bool = True
-    min_frames: int = 5  # kept frames at one pose that make a rest segment
-    crop_m: float = 0.015  # scene points this close to the predicted model are the target
-    min_points: int = 800  # fewer target points: the segment keeps its correction from before
+    min_frames: int = positive(5)  # kept frames at one pose that make a rest segment
+    crop_m: float = positive(0.015)  # scene points this close to the predicted model are the target
+    min_points: int = non_negative(800)  # fewer target points: the segment keeps its correction from before
     # ICP's correspondence radii, coarse to fine; the inlier share at the last one is the fit
-    icp_radii_m: tuple[float, ...] = (0.01, 0.005, 0.0025)
-    min_fitness: float = 0.4  # ICP inlier share (of the visible model, at the last radius) below which the result is dropped
-    max_rotation_deg: float = 15.0  # a larger correction is not trusted
+    icp_radii_m: tuple[float, ...] = positive((0.01, 0.005, 0.0025))
+    # ICP inlier share (of the visible model, at the last radius) below which the result is dropped
+    min_fitness: float = share(0.4)
+    max_rotation_deg: float = non_negative(15.0)  # a larger correction is not trusted
     # ICP moving the model's centroid more is checked for sliding: the shift is kept along the
     # directions the target's normals pin (eigenvalue of their mean n n^T at least
     # slide_ratio of the largest, registration.translation_constraint) and dropped along the
     # rest (all three dropped: "rotation only", about the centroid)
-    max_shift_m: float = 0.01
-    slide_ratio: float = 0.1
-    model_voxel_m: float = 0.003
-    normal_radius_m: float = 0.01  # the target's normals for point-to-plane ICP
+    max_shift_m: float = non_negative(0.01)
+    slide_ratio: float = share(0.1)
+    model_voxel_m: float = positive(0.003)
+    normal_radius_m: float = positive(0.01)  # the target's normals for point-to-plane ICP
     # frames of a segment whose depth is averaged into its view (evenly spaced; 1 = its
-    # middle frame alone); also the first segment's, which re-measures the model
-    view_frames: int = 30
+    # middle frame alone); also the first segment's, which measures the model again
+    view_frames: int = positive(30)
     # a pixel of a rest's averaged view is kept where at least this share of its frames
-    # measured it; for the first segment's view, which re-measures the model, model_min_share
-    view_min_share: float = 0.3
-    model_min_share: float = 0.3
+    # measured it; for the first segment's view, which measures the model again, model_min_share
+    view_min_share: float = share(0.3)
+    model_min_share: float = share(0.3)
     # only model points the view's depth would show (at most this far behind it) take part
     # in each ICP round (0 = the whole model)
-    visible_tolerance_m: float = 0.005
+    visible_tolerance_m: float = non_negative(0.005)
     # ICP is also started turned by these angles about the table normal (the carried pose is
     # 0); the start whose fit is best is kept. Without a table normal: the carried pose only
-    yaw_starts_deg: tuple[float, ...] = (0.0, -6.0, 6.0)
+    yaw_starts_deg: tuple[float, ...] = param((0.0, -6.0, 6.0), ge=-180, le=180)
     upright_fallback: bool = True  # an unregistered segment keeps its support face on the table
-    max_tilt_deg: float = 20.0  # a carried tilt above this may be a topple: no fallback
+    max_tilt_deg: float = non_negative(20.0)  # a carried tilt above this may be a topple: no fallback
 
 
 @dataclass
@@ -191,9 +191,8 @@ def guarded_icp(source: np.ndarray, target: np.ndarray, init: np.ndarray, radius
     """Point-to-plane ICP of ``source`` (N, 3) onto ``target`` (M, 3) from ``init`` (4, 4),
     redone point-to-point where it diverged: ended with no inliers, or turned more than
     ``max_turn_deg`` from ``init``. Point-to-plane's linearised step can overshoot on a
-    partial view whose normals constrain a turn poorly (the default scene's cat after its last
-    push, seen from its far side: 37 deg, then 81 deg and no inliers, where point-to-point
-    turned 8 deg). Returns (T, fitness at ``radius_m``)."""
+    partial view whose normals constrain a turn poorly (an object seen from its far side;
+    ``tests/data/cat_far_side.npz``). Returns (T, fitness at ``radius_m``)."""
     T, fitness, _ = icp(source, target, init, radius_m, point_to_plane=True, normal_radius=normal_radius_m)
     turn = np.degrees(rotation_angle(T[:3, :3] @ np.asarray(init)[:3, :3].T))
     if fitness <= 0.0 or turn > max_turn_deg:
@@ -217,7 +216,8 @@ def keep_pinned_shift(C: np.ndarray, centroid: np.ndarray, registered: np.ndarra
     return out, int(pinned.sum())
 
 
-def fit_rest_view(model_w: np.ndarray, view: RestView, start: np.ndarray, p: RestRegistrationParams) -> tuple[np.ndarray, float, int]:
+def fit_rest_view(model_w: np.ndarray, view: RestView, start: np.ndarray,
+                  p: RestRegistrationParams) -> tuple[np.ndarray, float, int]:
     """ICP of the model ``model_w`` (N, 3, world, at the predicted pose) onto ``view.points``
     (the target, M, 3) from the world-frame correction ``start`` (4, 4), through
     ``p.icp_radii_m``; each round uses only the model points the view would show at the
@@ -249,10 +249,9 @@ def register_rest_view(model_w: np.ndarray, view: RestView, up: np.ndarray | Non
     """``fit_rest_view`` from the predicted pose and from it turned by each of
     ``p.yaw_starts_deg`` about the table normal ``up`` (3,) through the model's centroid (no
     ``up``: the predicted pose only); the fit with the highest inlier share, the first of
-    equals. A roundish object's partial view has more than one basin in yaw: the default
-    scene's cat, turned 142 deg since its first view, ended 15 deg off from the predicted pose
-    alone (``tests/data/cat_turned_basin.npz``). Returns (correction C (4, 4), its inlier
-    share, the start's turn in degrees)."""
+    equals. A roundish object's partial view has more than one basin in yaw, and the predicted
+    pose alone can end in the wrong one (``tests/data/cat_turned_basin.npz``). Returns
+    (correction C (4, 4), its inlier share, the start's turn in degrees)."""
     c_w = np.asarray(model_w, dtype=np.float64).mean(axis=0)
     best = None
     for yaw in (p.yaw_starts_deg if up is not None else (0.0,)):
@@ -262,6 +261,36 @@ def register_rest_view(model_w: np.ndarray, view: RestView, up: np.ndarray | Non
     return best
 
 
+def first_rest_model(model: np.ndarray, track: np.ndarray, segments: list[list[int]],
+                     view_of: Callable[[list[int], float], RestView], p: RestRegistrationParams) -> np.ndarray:
+    """The object's model (N, 3, object frame) measured again in the first rest segment's view
+    (``p.model_min_share``): the view's points within the finest ICP radius of ``model`` placed
+    at the segment's pose in ``track`` (n, 4, 4), when there are at least ``p.min_points``;
+    else ``model`` as it is."""
+    from scipy.spatial import cKDTree
+
+    if segments and len(model):
+        first = view_of(evenly_spaced(segments[0], p.view_frames), p.model_min_share).points
+        T0 = track[segments[0][0]]
+        near = first[cKDTree(transform_points(T0, model)).query(first)[0] < min(p.icp_radii_m)] if len(first) else first
+        if len(near) >= p.min_points:
+            model = voxel_merge(np.zeros((0, 3)), transform_points(invert(T0), near), p.model_voxel_m)
+    return model
+
+
+def crop_to_model(view: RestView, model_w: np.ndarray, crop_m: float) -> RestView:
+    """``view`` with only its points within ``crop_m`` of the predicted model ``model_w`` (N, 3,
+    world): the registration's target."""
+    from scipy.spatial import cKDTree
+
+    points = view.points
+    if len(points):
+        near = cKDTree(model_w).query(points, distance_upper_bound=crop_m)[0] < crop_m
+    else:
+        near = np.zeros(0, bool)
+    return RestView(points[near], view.visible)
+
+
 def register_rest_segments(track: np.ndarray, kept: list[int], model_object: np.ndarray,
                            view_of: Callable[[list[int], float], RestView], p: RestRegistrationParams,
                            up: np.ndarray | None = None) -> RestRegistration:
@@ -269,7 +298,7 @@ def register_rest_segments(track: np.ndarray, kept: list[int], model_object: np.
 
     model_object (N, 3): the object's points in its own frame, seen at the first segment's
     pose. view_of(frames, min_share) -> RestView: what the camera shows over those frames of
-    one rest (``stages.pose_init`` averages their depth, a pixel kept where at least
+    one rest (``stages.tracking.initial_tracks`` averages their depth, a pixel kept where at least
     ``min_share`` of them measured it), called with ``p.view_frames`` evenly spaced
     frames of a segment. The first segment's view re-measures the model (its points within
     the last ICP radius of the given one, when there are at least ``p.min_points``).
@@ -279,19 +308,15 @@ def register_rest_segments(track: np.ndarray, kept: list[int], model_object: np.
     from scipy.spatial import cKDTree  # here, not at the top: every `poke` command imports this module
 
     if not p.icp_radii_m or min(p.icp_radii_m) <= 0:
-        raise ValueError(f"pose_init.rest_registration.icp_radii_m must list positive radii (m), got {list(p.icp_radii_m)}")
+        raise ValueError("pose_init.rest_registration.icp_radii_m must list positive radii (m), "
+                         f"got {list(p.icp_radii_m)}")
     if not p.yaw_starts_deg:
-        raise ValueError("pose_init.rest_registration.yaw_starts_deg must list at least one start (0 = the carried pose)")
+        raise ValueError("pose_init.rest_registration.yaw_starts_deg must list at least one start "
+                         "(0 = the carried pose)")
     track = np.asarray(track, dtype=np.float64)
     segments = rest_segments(track, kept, p.min_frames)
-    model = np.asarray(model_object, dtype=np.float64)
+    model = first_rest_model(np.asarray(model_object, dtype=np.float64), track, segments, view_of, p)
     finest = min(p.icp_radii_m)
-    if segments and len(model):
-        first = view_of(evenly_spaced(segments[0], p.view_frames), p.model_min_share).points
-        T0 = track[segments[0][0]]
-        near = first[cKDTree(transform_points(T0, model)).query(first)[0] < finest] if len(first) else first
-        if len(near) >= p.min_points:
-            model = voxel_merge(np.zeros((0, 3)), transform_points(invert(T0), near), p.model_voxel_m)
     centroid = model.mean(axis=0) if len(model) else np.zeros(3)
     D = np.eye(4)
     C_world = np.eye(4)
@@ -304,10 +329,7 @@ def register_rest_segments(track: np.ndarray, kept: list[int], model_object: np.
         guess = C_world @ track[t]
         model_w = transform_points(guess, model)
         frames = evenly_spaced(seg, p.view_frames)
-        view = view_of(frames, p.view_min_share)
-        points = view.points
-        near = cKDTree(model_w).query(points, distance_upper_bound=p.crop_m)[0] < p.crop_m if len(points) else np.zeros(0, bool)
-        target = RestView(points[near], view.visible)
+        target = crop_to_model(view_of(frames, p.view_min_share), model_w, p.crop_m)
         res = SegmentResult(seg[0], seg[-1], len(target.points), views=len(frames))
         if len(target.points) < p.min_points:
             res.outcome = "too few points"
@@ -324,16 +346,17 @@ def register_rest_segments(track: np.ndarray, kept: list[int], model_object: np.
                 if res.shift_m > p.max_shift_m:
                     # point-to-plane ICP slides along flat faces (a box seen on its top and long
                     # side has no constraint along its length); a shift that the normals pin
-                    # is the chain's drift, which ICP corrects (the cat's, over 1 cm, when its
-                    # pushes were recorded without depth quantisation)
+                    # is the chain's drift, which ICP corrects
                     C, pinned = keep_pinned_shift(C, c_w, transform_points(C, model_w), target.points, p)
                     res.outcome = "registered" if pinned == 3 else "slide removed" if pinned else "rotation only"
                 D = invert(track[t]) @ C @ guess
                 C_world = C @ C_world
                 registered = transform_points(C, model_w)
                 close = cKDTree(registered).query(target.points)[0] < finest
-                model = voxel_merge(model, transform_points(invert(track[t] @ D), target.points[close]), p.model_voxel_m)
-        if res.outcome not in ("registered", "slide removed", "rotation only") and p.upright_fallback and up is not None:
+                model = voxel_merge(model, transform_points(invert(track[t] @ D), target.points[close]),
+                                    p.model_voxel_m)
+        unregistered = res.outcome not in ("registered", "slide removed", "rotation only")
+        if unregistered and p.upright_fallback and up is not None:
             upright, tilt = upright_pose(track[t] @ D, T_ref, np.asarray(up, dtype=np.float64), centroid)
             if np.degrees(tilt) <= p.max_tilt_deg:
                 D = invert(track[t]) @ upright

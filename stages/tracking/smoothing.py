@@ -1,8 +1,7 @@
 """Temporal smoothing of a pose track's motion frames.
 
-The chained steps of ``pose_init`` are noisy where an object moves: on the default scene the
-duck, pushed by about 0.2 deg a frame, got steps of 0.4-3.6 deg (the pusher covers much of a
-small object, and one frame's flow and ICP see few of its points). The true motion of a pushed
+The chained steps of ``pose_init`` are noisy where an object moves: the pusher covers much of
+a small object, and one frame's flow and ICP see few of its points. The true motion of a pushed
 object is smooth over a few frames at the camera's rate, so each moving frame's pose is
 replaced by the Savitzky-Golay average of the poses of the kept frames around it (the
 weights of a local polynomial fit, degree 2 by default, which follows a push's acceleration):
