@@ -6,7 +6,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 POKE   := $(BIN)/poke
 
-.PHONY: setup test test-fast reconstruct status bench bench-discovery bench-recon bench-seeds ablation clean-venv
+.PHONY: setup test test-fast reconstruct status bench bench-discovery bench-recon bench-seeds bench-determinism ablation clean-venv
 
 setup: $(STAMP)
 
@@ -39,6 +39,10 @@ bench-recon: setup
 
 bench-seeds: setup
 	$(BIN)/python bench/seed_spread.py $(ARGS)
+
+# `reconstruct --force` three times on the default, and whether the checkpoints' bytes agree.
+bench-determinism: setup
+	$(BIN)/python bench/determinism.py $(ARGS)
 
 ablation: setup
 	@$(BIN)/python bench/ablation.py $(ARGS)

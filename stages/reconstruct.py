@@ -20,18 +20,15 @@ from stages.neural.params import ReconstructParams
 
 
 def run(ctx) -> None:
-    import torch
-
+    from stages.neural.determinism import deterministic_torch
     from stages.neural.reconstruction import ReconstructionInputs, ReconstructionOutputs, reconstruct
     from stages.neural.training import pick_device
 
     p: ReconstructParams = ctx.params.reconstruct
-    torch.manual_seed(p.seed)
-    if p.threads > 0:
-        torch.set_num_threads(p.threads)
-    device = pick_device(p.device)
-    metrics = reconstruct(ReconstructionInputs(**ctx.inputs), ReconstructionOutputs(**ctx.outputs), p, device,
-                          ctx.progress, ctx.log)
+    with deterministic_torch(p.threads, p.seed):
+        device = pick_device(p.device)
+        metrics = reconstruct(ReconstructionInputs(**ctx.inputs), ReconstructionOutputs(**ctx.outputs), p, device,
+                              ctx.progress, ctx.log)
     ctx.metrics.update(metrics)
 
 

@@ -185,14 +185,25 @@ def test_comments_carry_no_commit_hashes_or_measured_figures():
 
 
 _CITED_DOC = re.compile(r"(?<![\w/.-])((?:[\w.-]+/)*[\w.-]+\.md)\b")
+# Markdown files that the pipeline and the benchmarks write (not documents to read in the tree)
+_WRITTEN = ("bench/out/", "tables/")
+
+
+def _cited_documents(path: Path) -> list[str]:
+    """The ``*.md`` paths a Markdown file's text, or a code file's comments and docstrings, cite."""
+    if path.suffix == ".md":
+        texts = [path.read_text()]
+    else:
+        texts = [text for _, text in _comments_and_docstrings(path)]
+    return [m.group(1) for text in texts for m in _CITED_DOC.finditer(text)
+            if not m.group(1).startswith(_WRITTEN)]
 
 
 def test_every_document_the_code_and_docs_cite_is_in_the_repository():
     missing = []
     sources = _python_files(*CODE_DIRS) + sorted(REPO.glob("*.md")) + sorted((REPO / "docs").rglob("*.md"))
     for path in sources:
-        for m in _CITED_DOC.finditer(path.read_text()):
-            cited = m.group(1)
+        for cited in _cited_documents(path):
             candidates = [REPO / cited, path.parent / cited, REPO / "docs" / cited]
             if not any(c.is_file() for c in candidates):
                 missing.append(f"{_rel(path)} cites {cited}")

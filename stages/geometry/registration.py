@@ -54,8 +54,8 @@ def ransac_rigid(src: np.ndarray, dst: np.ndarray, threshold: float, iterations:
 def one_openmp_thread():
     """Within the block, OpenMP libraries (open3d's) run one thread. open3d's ICP sums its
     correspondences over threads in whatever order they finish, so two runs on the same
-    input gave poses differing by up to 1e-13 (in 921 of the default scene's poses), and
-    every stage downstream saw a changed input. With one thread they are byte-identical."""
+    input can give poses that differ in their last bits, and every stage downstream would see
+    a changed input. With one thread they are byte-identical."""
     import open3d  # noqa: F401  (loaded first: the limit reaches only libraries already loaded)
     from threadpoolctl import threadpool_limits
 

@@ -166,7 +166,10 @@ class ReconstructParams:
 
     seed: int = non_negative(0)  # torch's global seed (field initialisation) and the samplers'
     device: str = choice("auto", "auto", "cpu", "cuda")  # "auto": CUDA when there is one
-    threads: int = non_negative(0)  # torch CPU threads, 0 = torch's default
+    # torch CPU threads. Some kernels split their work (and their float sums) by the thread
+    # count, so it is fixed and part of the version key: the same key gives the same bytes on
+    # machines of one CPU kind. 0 = torch's default, the machine's cores.
+    threads: int = non_negative(2)
     rays_per_batch: int = positive(1024)
     frames_per_batch: int = non_negative(32)  # a batch's rays come from this many frames (0 = any frame)
     share_static_poses: bool = True  # a frame where an object has no mask reuses the previous frame's pose twist
