@@ -191,7 +191,7 @@ _WRITTEN = ("bench/out/", "tables/")
 
 def _cited_documents(path: Path) -> list[str]:
     """The ``*.md`` paths a Markdown file's text, or a code file's comments and docstrings, cite."""
-    if path.suffix == ".md":
+    if path.suffix != ".py":
         texts = [path.read_text()]
     else:
         texts = [text for _, text in _comments_and_docstrings(path)]
@@ -200,8 +200,12 @@ def _cited_documents(path: Path) -> list[str]:
 
 
 def test_every_document_the_code_and_docs_cite_is_in_the_repository():
+    outside = [f"{_rel(p)} cites a file outside the repository" for p in _python_files(*CODE_DIRS)
+               if re.search(r"\.\./shared", p.read_text())]
+    assert not outside, "\n".join(outside)
     missing = []
-    sources = _python_files(*CODE_DIRS) + sorted(REPO.glob("*.md")) + sorted((REPO / "docs").rglob("*.md"))
+    sources = (_python_files(*CODE_DIRS) + sorted(REPO.glob("*.md")) + sorted((REPO / "docs").rglob("*.md"))
+               + sorted((REPO / "configs").rglob("*.yaml")) + [REPO / "pyproject.toml", REPO / "Makefile"])
     for path in sources:
         for cited in _cited_documents(path):
             candidates = [REPO / cited, path.parent / cited, REPO / "docs" / cited]

@@ -1,4 +1,4 @@
-# The paper's model and config (DESIGN.md): MLPs with positional encoding (VolSDF's 8 x 256
+# The paper's model and config (docs/design.md): MLPs with positional encoding (VolSDF's 8 x 256
 # SDF network, an 8 x 256 background NeRF), 192 uniform samples per ray shared by all fields
 # (no per-object or depth-guided samples), Adam 5e-4 (fields) / 1e-3 (poses), 10k + 10k + 50k
 # iterations. Slow on a CPU: bench/recon_speed.py runs it under wall-clock budgets.
