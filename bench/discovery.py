@@ -30,7 +30,8 @@ def run_seed(store: Path, seed: int, extra: list[str]) -> dict:
                           cwd=REPO, capture_output=True, text=True)
     wall = time.monotonic() - t0
     if proc.returncode != 0:
-        return {"seed": seed, "error": proc.stderr.strip().splitlines()[-1] if proc.stderr else "failed", "wall_s": wall}
+        error = proc.stderr.strip().splitlines()[-1] if proc.stderr else "failed"
+        return {"seed": seed, "error": error, "wall_s": wall}
     # `show poke` would give the latest version, which a parallel seed may have replaced: find ours
     version = run_versions(proc.stdout)["poke"]
     m = json.loads(subprocess.run([*poke_cmd(), "show", f"poke@{version}", "--json", "--store", str(store)],
@@ -84,7 +85,8 @@ def main() -> int:
             print(f"{r['seed']:>4}  ERROR {r['error']}")
             continue
         yaw = ", ".join(f"{k} {v:.0f}" for k, v in sorted(r["yaw_deg"].items()))
-        print(f"{r['seed']:>4} {r['movable_found']:>3}/{r['movable']:<3} {r['immovable_pruned']:>3}/{r['immovable']:<3} "
+        print(f"{r['seed']:>4} {r['movable_found']:>3}/{r['movable']:<3} "
+              f"{r['immovable_pruned']:>3}/{r['immovable']:<3} "
               f"{r['contacts_non_target_steps']:>8} {r['frames']:>6} {r['wall_s']:>7.1f}  {yaw}")
     found = sum(r["movable_found"] for r in ok)
     movable = sum(r["movable"] for r in ok)
@@ -105,7 +107,8 @@ def main() -> int:
     print(f"movable objects found   {summary['movable_found_pct']}%   (target 100%)")
     print(f"immovable pruned        {summary['immovable_pruned_pct']}%   (target 100%)")
     print(f"non-target arm contacts {summary['contacts_non_target_steps']} physics steps   (target 0)")
-    print(f"objects rotated >= 120  {summary['objects_with_yaw_ge_120']}   (min {summary['yaw_deg_min']}, median {summary['yaw_deg_median']})")
+    print(f"objects rotated >= 120  {summary['objects_with_yaw_ge_120']}   "
+          f"(min {summary['yaw_deg_min']}, median {summary['yaw_deg_median']})")
     print(f"default scene wall time {summary['default_scene_wall_s']} s   (target <= 180 s)")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)

@@ -22,7 +22,8 @@ def poke_cmd() -> list[str]:
 def run_versions(stdout: str) -> dict[str, str]:
     """Stage -> version from a `poke run`'s report. `poke show` takes no config, so a
     benchmark that ran with `-c`/`-s` finds its own versions here."""
-    return {l.split()[0]: l.split()[1] for l in stdout.splitlines() if l.startswith("  ") and len(l.split()) >= 3}
+    return {line.split()[0]: line.split()[1] for line in stdout.splitlines()
+            if line.startswith("  ") and len(line.split()) >= 3}
 
 
 def poke(*args: str) -> str:

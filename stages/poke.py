@@ -20,7 +20,13 @@ from stages.sim.world import SceneParams
 def run(ctx) -> None:
     from stages.poking.session import run_poking
 
-    run_poking(ctx)
+    metrics = run_poking(
+        world_dir=ctx.inputs["world"], proposals_dir=ctx.inputs["proposals"], scene=ctx.params.scene,
+        proposal_params=ctx.params.proposals, poking=ctx.params.poking, recording_path=ctx.outputs["recording"],
+        gt_dir=ctx.outputs["gt"], preview_path=ctx.outputs["preview"], log_path=ctx.outputs["log"],
+        previews_dir=ctx.workdir / "pokes", progress=ctx.progress, log=ctx.log,
+    )
+    ctx.metrics.update(metrics)
 
 
 STAGE = Stage(

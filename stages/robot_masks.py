@@ -15,6 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from pipeline import Stage
+from pipeline.params import non_negative
 from stages.robot.ur5_model import UR5_URDF, PusherParams
 
 
@@ -23,14 +24,14 @@ class RobotMaskParams:
     urdf: str = UR5_URDF  # absolute, or relative to example-robot-data's share folder
     pusher: PusherParams = field(default_factory=PusherParams)  # the tool on tool0
     base_frame: str = "base_link"  # the /tf_static frame of the URDF's root link
-    dilation_px: int = 4
+    dilation_px: int = non_negative(4)  # the silhouette grows by a disc of this radius (0: not at all)
 
 
 def run(ctx) -> None:
     import imageio.v3 as iio
     import numpy as np
 
-    from stages.recording.mcap_io import Recording
+    from stages.recording.reader import Recording
     from stages.robot.arm_masks import depth_to_mm_png, dilate_mask
     from stages.robot.ur5_model import write_robot_urdf
     from stages.robot.renderer import RobotRenderer

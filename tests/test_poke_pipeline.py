@@ -34,6 +34,11 @@ def _show(store: Path, spec: str) -> dict:
     return json.loads(_poke(store, "show", spec, "--json").stdout)
 
 
+def _evaluate_table(store: Path, name: str) -> str:
+    """The ``evaluate`` stage's Markdown table ``name`` (an output file, not a document)."""
+    return (Path(_show(store, "evaluate")["path"]) / "tables" / (name + ".md")).read_text()
+
+
 @pytest.mark.slow
 def test_tiny_chain_discovers_the_object_and_records_ros2(tiny_store):
     from rosbags.highlevel import AnyReader
@@ -58,7 +63,8 @@ def test_tiny_chain_discovers_the_object_and_records_ros2(tiny_store):
         assert counts["/camera/color/camera_info"] == frames
         assert counts["/joint_states"] > frames
         events = []
-        for conn, _, raw in reader.messages([c for c in reader.connections if c.topic in ("/poke/events", "/camera/color/image_raw")]):
+        wanted = [c for c in reader.connections if c.topic in ("/poke/events", "/camera/color/image_raw")]
+        for conn, _, raw in reader.messages(wanted):
             msg = reader.deserialize(raw, conn.msgtype)
             if conn.topic == "/poke/events":
                 events.append(json.loads(msg.data))
@@ -87,7 +93,7 @@ def test_recording_is_byte_identical_when_rerun(tiny_store):
 def test_reader_gives_frames_without_mcap_knowledge(tiny_store):
     import numpy as np
 
-    from stages.recording.mcap_io import Recording
+    from stages.recording.reader import Recording
 
     rec = Recording(Path(_show(tiny_store, "poke")["path"]) / "recording.mcap")
     assert rec.image_size == (320, 160)
@@ -131,7 +137,8 @@ def test_ground_truth_is_read_by_evaluation_stages_only():
         for local, ref in stage.input_refs.items():
             reads_gt = ref.stage == "poke" and ref.output in (None, "gt")
             if reads_gt:
-                assert stage.name.startswith("evaluate"), f"stage '{stage.name}' input '{local}' reads poke's ground truth"
+                assert stage.name.startswith("evaluate"), \
+                    f"stage '{stage.name}' input '{local}' reads poke's ground truth"
 
 
 @pytest.mark.slow
@@ -151,7 +158,7 @@ def test_robot_masks_match_the_simulators_segmentation_of_the_arm(tiny_store):
     assert tp / (tp + fn) > 0.99  # every arm pixel is masked
     assert tp / (tp + fp) > 0.95  # the rest: arm parts hidden behind the object
     # the rendered arm depth agrees with the recorded depth where the arm is seen
-    from stages.recording.mcap_io import Recording
+    from stages.recording.reader import Recording
     from stages.robot.arm_masks import load_arm_depth
 
     rec = Recording(Path(_show(tiny_store, "poke")["path"]) / "recording.mcap")
@@ -217,12 +224,13 @@ def test_initial_masks_and_poses_are_scored_against_ground_truth(tiny_store):
     assert box["mask_iou"] > 0.5
     assert box["trans_mean_cm"] < 2.0 and box["rot_mean_deg"] < 15.0
     segments = _show(tiny_store, "pose_init")["metrics"]["objects"]["0"]["rest_segments"]
-    assert segments and {s["outcome"] for s in segments} <= {"registered", "rotation only", "too few points", "poor fit", "too large"}
+    outcomes = {"registered", "rotation only", "too few points", "poor fit", "too large"}
+    assert segments and {s["outcome"] for s in segments} <= outcomes
     assert all(s["frames"][0] <= s["frames"][1] for s in segments)
     poses = Path(_show(tiny_store, "pose_init")["path"]) / "poses"
     tum = (poses / "object_0.tum").read_text().splitlines()
     assert len(tum) == _show(tiny_store, "poke")["metrics"]["frames"] and len(tum[0].split()) == 8
-    table = (Path(_show(tiny_store, "evaluate")["path"]) / "tables" / "init.md").read_text()
+    table = _evaluate_table(tiny_store, "init")
     assert "| box |" in table
 
 
@@ -242,7 +250,8 @@ def test_tiny_reconstruction_learns_and_its_mesh_lies_on_the_box(tiny_store):
     assert (Path(rec["path"]) / "previews" / "losses.png").stat().st_size > 1000
     mesh_dir = Path(_show(tiny_store, "mesh")["path"]) / "meshes"
     mesh = trimesh.load(mesh_dir / "object_0.ply", force="mesh")
-    assert len(mesh.faces) > 500 and (mesh_dir / "object_0.glb").exists() and (mesh_dir / "object_0_turntable.png").exists()
+    assert len(mesh.faces) > 500
+    assert (mesh_dir / "object_0.glb").exists() and (mesh_dir / "object_0_turntable.png").exists()
     ev = _show(tiny_store, "evaluate")["metrics"]
     box = ev["objects"]["box"]
     assert set(box) >= {"rot_mean_deg", "rot_max_deg", "trans_mean_cm", "trans_max_cm", "chamfer", "fscore",
@@ -250,7 +259,7 @@ def test_tiny_reconstruction_learns_and_its_mesh_lies_on_the_box(tiny_store):
     assert box["fscore"] > 0.3 and box["chamfer"] < 1.0  # near the true box (loose: a tiny, short run)
     assert box["mask_iou"] > 0.5
     assert ev["discovery"] == {"movable_found": 1, "movable": 1, "immovable_pruned": 0, "immovable": 0}
-    table = (Path(_show(tiny_store, "evaluate")["path"]) / "tables" / "reconstruction.md").read_text()
+    table = _evaluate_table(tiny_store, "reconstruction")
     assert "| box | ours |" in table and "Table II" in table
     # the tiny scene's box stays in view: every kept frame counts, and the in-view figures are the figures
     assert box["in_view_frames"] == _show(tiny_store, "frames")["metrics"]["kept"]

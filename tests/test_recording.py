@@ -1,4 +1,4 @@
-"""The ROS 2 MCAP recording (stages/recording.py): real files in tmp_path, read back by our
+"""The ROS 2 MCAP recording (stages/recording/): real files in tmp_path, read back by our
 reader and by an independent one (rosbags)."""
 
 from __future__ import annotations
@@ -13,16 +13,11 @@ from mcap.reader import make_reader
 from mcap_ros2.writer import Writer as Ros2Writer
 
 from stages.geometry.transforms import make_transform, rotvec_to_matrix
-from stages.recording.mcap_io import (
-    CAMERA_FRAME,
-    TOPIC_TYPES,
-    TOPICS,
-    Recording,
-    RecordingError,
-    RecordingWriter,
-    message_definition,
-    write_rosbag2_metadata,
-)
+from stages.recording.errors import RecordingError
+from stages.recording.messages import CAMERA_FRAME, TOPIC_TYPES, TOPICS, message_definition
+from stages.recording.reader import Recording
+from stages.recording.rosbag2 import write_rosbag2_metadata
+from stages.recording.writer import RecordingWriter
 
 H, W = 48, 64
 N_FRAMES = 5

@@ -33,7 +33,8 @@ def test_a_settled_duck_does_not_creep_on_the_table(tmp_path):
     # the default scene's duck: a round bottom on one or a few contact points. With next to no
     # rolling friction (1e-4 m) it kept rocking and turned ~0.5 deg per 36 s at rest for good,
     # a drift no real duck has and no tracker can see
-    spec = ObjectSpec(name="duck", shape="mesh", mesh="duck.obj", scale=0.05, upright_rpy_deg=(90, 0, 0), texture="model")
+    spec = ObjectSpec(name="duck", shape="mesh", mesh="duck.obj", scale=0.05, upright_rpy_deg=(90, 0, 0),
+                      texture="model")
     prepared = prepare_object(spec, tmp_path)
     turn, shift = creep_at_rest(prepared.urdf, prepared.half_height + 0.01)
     assert turn < 0.02 and shift < 0.02, (turn, shift)

@@ -22,16 +22,9 @@ import pytest
 
 from stages.geometry.transforms import make_transform, rotvec_to_matrix
 from stages.robot.interface import MotionLimits, RobotError, Workspace, WorkspaceViolation
-from stages.robot.ur_rtde_arm import (
-    RTDE_PORT,
-    UR5_HOME_Q,
-    URRtdeArm,
-    URRtdeConfig,
-    dashboard_stop,
-    pose_vector_to_transform,
-    transform_to_pose_vector,
-    ur5_forward_kinematics,
-)
+from stages.robot.ur5_kinematics import (UR5_HOME_Q, pose_vector_to_transform, transform_to_pose_vector,
+                                         ur5_forward_kinematics)
+from stages.robot.ur_rtde_arm import RTDE_PORT, URRtdeArm, URRtdeConfig, dashboard_stop
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -86,7 +79,8 @@ def test_pose_vector_known_values_and_180_degrees():
     np.testing.assert_allclose(transform_to_pose_vector(np.eye(4)), np.zeros(6), atol=1e-12)
     Rz90 = rotvec_to_matrix([0, 0, math.pi / 2])
     np.testing.assert_allclose(Rz90, [[0, -1, 0], [1, 0, 0], [0, 0, 1]], atol=1e-12)
-    np.testing.assert_allclose(transform_to_pose_vector(make_transform(Rz90, [1, 2, 3])), [1, 2, 3, 0, 0, math.pi / 2], atol=1e-12)
+    np.testing.assert_allclose(transform_to_pose_vector(make_transform(Rz90, [1, 2, 3])), [1, 2, 3, 0, 0, math.pi / 2],
+                               atol=1e-12)
     # tool pointing down (180 degrees about x), the usual poking orientation, and other 180s
     for axis in ([1, 0, 0], [0, 1, 0], [0, 0, 1], [1, -2, 3], [-1, 1, 0.5]):
         k = np.asarray(axis, float) / np.linalg.norm(axis)
@@ -138,7 +132,8 @@ def test_importing_and_dry_run_never_load_ur_rtde():
     code = (
         "import sys\n"
         "import numpy as np\n"
-        "from stages.robot.ur_rtde_arm import URRtdeArm, URRtdeConfig, pose_vector_to_transform\n"
+        "from stages.robot.ur_rtde_arm import URRtdeArm, URRtdeConfig\n"
+        "from stages.robot.ur5_kinematics import pose_vector_to_transform\n"
         "assert 'rtde_control' not in sys.modules and 'rtde_receive' not in sys.modules\n"
         "arm = URRtdeArm(URRtdeConfig(dry_run=True))\n"
         "arm.move_linear(pose_vector_to_transform([0.4, 0.1, 0.2, 3.14159, 0, 0]), 0.1, 0.2)\n"

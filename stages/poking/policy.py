@@ -10,35 +10,35 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from pipeline.params import non_negative, param, positive
 from stages.perception.discovery import TrackParams
 
 
 @dataclass
 class PokingParams:
-    iterations: int = 4  # N_p
-    start_distance: float = 0.45  # d_s, in units of the box's long side (d is not normalised)
-    poke_distance: float = 0.6  # d_p, likewise
-    tool_height_m: float = 0.015  # tool tip above the plane, constant during a poke
-    approach_height_m: float = 0.17  # tool tip height when moving above the table (clears the objects)
-    approach_speed: float = 0.2  # m/s
-    push_speed: float = 0.05
-    lift_speed: float = 0.15
-    linear_accel: float = 0.5  # m/s^2
-    joint_speed: float = 1.2  # rad/s
-    joint_accel: float = 2.5
-    settle_s: float = 0.5  # recorded after each push while the object comes to rest
-    safety_margin_m: float = 0.015  # clearance kept from other proposals
-    wrist_radius_m: float = 0.06  # used for proposals taller than the pusher's free length
-    path_check_step_m: float = 0.02  # reach is checked every this far along the poke
+    iterations: int = non_negative(4)  # N_p
+    start_distance: float = non_negative(0.45)  # d_s, in units of the box's long side (d is not normalised)
+    poke_distance: float = positive(0.6)  # d_p, likewise
+    tool_height_m: float = non_negative(0.015)  # tool tip above the plane, constant during a poke
+    approach_height_m: float = positive(0.17)  # tool tip height when moving above the table (clears the objects)
+    approach_speed: float = positive(0.2)  # m/s
+    push_speed: float = positive(0.05)
+    lift_speed: float = positive(0.15)
+    linear_accel: float = positive(0.5)  # m/s^2
+    joint_speed: float = positive(1.2)  # rad/s
+    joint_accel: float = positive(2.5)  # rad/s^2
+    settle_s: float = non_negative(0.5)  # recorded after each push while the object comes to rest
+    safety_margin_m: float = non_negative(0.015)  # clearance kept from other proposals
+    wrist_radius_m: float = non_negative(0.06)  # used for proposals taller than the pusher's free length
+    path_check_step_m: float = positive(0.02)  # reach is checked every this far along the poke
     # when Algorithm 1's poke is unsafe: its mirror image, then both with the push shortened
     # to these fractions of d_p (enough to tell a movable proposal from a fixed one)
-    shortened_pokes: tuple[float, ...] = (0.6, 0.35)
+    shortened_pokes: tuple[float, ...] = param((0.6, 0.35), gt=0, le=1)
     # a poke must leave the pushed proposal inside the camera image with this margin (pixels):
     # its box, moved as far as the tool goes past the contact point, from the table up to its
     # height. An object pushed out of view can be neither tracked nor reconstructed there
-    # (on the default scene Algorithm 1 pushed the box off the bottom of the image: out of
-    # view in 247 of 351 kept frames). < 0: no such check (the paper's)
-    keep_in_view_margin_px: float = 10.0
+    # (Algorithm 1 alone can push an object off the image). < 0: no such check (the paper's)
+    keep_in_view_margin_px: float = param(10.0)
     track: TrackParams = field(default_factory=TrackParams)  # box update after each poke
 
 
@@ -69,7 +69,8 @@ def mirrored(g: PokeGeometry, corners: np.ndarray) -> PokeGeometry:
     return PokeGeometry(f(g.p1), f(g.p2), g.r_deg, -g.direction, f(g.contact), f(g.start), f(g.end))
 
 
-def candidate_pokes(g: PokeGeometry, corners: np.ndarray, shortened: tuple[float, ...]) -> list[tuple[str, PokeGeometry]]:
+def candidate_pokes(g: PokeGeometry, corners: np.ndarray,
+                    shortened: tuple[float, ...]) -> list[tuple[str, PokeGeometry]]:
     """Pokes to try in order: Algorithm 1's, its mirror image, then both with the push
     shortened (the end point moved towards the contact point)."""
     base = [("algorithm1", g), ("mirrored", mirrored(g, corners))]
@@ -153,7 +154,8 @@ def _segment_box_distance(a: np.ndarray, b: np.ndarray, corners: np.ndarray) -> 
         c, d = corners[i], corners[(i + 1) % 4]
         if _segments_intersect(a, b, c, d):
             return 0.0
-        best = min(best, _point_segment(a, c, d), _point_segment(b, c, d), _point_segment(c, a, b), _point_segment(d, a, b))
+        best = min(best, _point_segment(a, c, d), _point_segment(b, c, d), _point_segment(c, a, b),
+                   _point_segment(d, a, b))
     return float(best)
 
 
@@ -200,7 +202,8 @@ def check_path_clear(start: np.ndarray, end: np.ndarray, target: int, boxes: dic
             clearance = max(clearance, params.wrist_radius_m + params.safety_margin_m)  # the wrist passes low
         dist = _segment_box_distance(start, end, corners)
         if dist < clearance:
-            return False, f"the poke path passes {dist * 100:.1f} cm from proposal {pid} (needs {clearance * 100:.1f} cm)"
+            return False, (f"the poke path passes {dist * 100:.1f} cm from proposal {pid} "
+                           f"(needs {clearance * 100:.1f} cm)")
     if contact is not None:
         # the pushed object travels about as far as the tool goes past the contact point
         moved = np.asarray(boxes[target]) + (np.asarray(end) - np.asarray(contact))

@@ -1,97 +1,39 @@
-"""The poking session behind the ``poke`` stage: robot, recorder, policy and box updates."""
+"""The poking session behind the ``poke`` stage: robot, recorder, policy and box updates.
+
+:func:`run_poking` pokes every proposal in the paper's order, up to N_p times each, in the
+simulator, records it all into a ROS 2 MCAP recording and writes the simulator's ground truth
+beside it. World-frame positions are metres, with z perpendicular to the table.
+"""
 
 from __future__ import annotations
 
 import json
-import shutil
+import logging
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, Callable
 
 import numpy as np
 
 from stages.geometry.camera import PinholeCamera
-from stages.sim.depth_noise import depth_to_millimetres
-from stages.perception.discovery import Plane, Proposal, ProposalParams, TrackFrame, track_proposal
 from stages.geometry.transforms import make_transform, rotation_about_z, yaw_of
+from stages.perception.discovery import Plane, Proposal, ProposalParams, TrackFrame, track_proposal
+from stages.poking.ground_truth import ROBOT_LABEL, accumulated_yaw, match_proposals, write_ground_truth
 from stages.poking.policy import (PokingParams, candidate_pokes, check_path_clear, inside_region, moved_box_in_view,
                                   obstacle_boxes, poke_start_end, poking_order)
+from stages.poking.recorder import PokeRecorder
 from stages.robot.interface import RobotError
-from stages.sim.world import Observation, SceneParams
+from stages.sim.world import SceneParams
 
 TOOL_DOWN = np.diag([1.0, -1.0, -1.0])  # tool z axis pointing at the table
-ROBOT_LABEL = 255
+
+# what one poke attempt leads to
+_NEXT = "next"  # poke the proposal again
+_UNSAFE = "unsafe"  # no safe poke now: try the proposal once more at the end
+_DONE = "done"  # the proposal is done: it did not move (pruned if it never did), or its descent was stopped
 
 
-# ----------------------------------------------------------------------------- recorder
-class PokeRecorder:
-    """Writes frames (at ``fps`` while ``recording``), joint states and ground truth."""
-
-    def __init__(self, session, writer, fps: float, joint_rate_hz: float, gt_dir: Path, object_labels: dict[int, int]):
-        self.session = session
-        self.world = session.world
-        self.writer = writer
-        self.period = 1.0 / fps
-        self.js_period = 1.0 / joint_rate_hz
-        self.next_frame_t = 0.0
-        self.next_js_t = 0.0
-        self.recording = False
-        self.frames = 0
-        self.gt_dir = gt_dir
-        (gt_dir / "segmentation").mkdir(parents=True, exist_ok=True)
-        self.labels = object_labels  # pybullet body id -> label
-        self.gt_frames: list[dict] = []
-        self.watch: list[str] = []  # objects whose contact with the arm is counted
-        self.contact_steps: dict[str, int] = {}
-        self.kept: list[TrackFrame] = []  # frames recorded since start(), for the box update
-
-    def start(self) -> None:
-        self.recording = True
-        self.kept = []
-        self.next_frame_t = self.world.time_s
-
-    def stop(self) -> None:
-        self.recording = False
-
-    def tick(self, world) -> None:
-        t = world.time_s
-        if t + 1e-9 >= self.next_js_t:
-            self._joint_state()
-            self.next_js_t = t + self.js_period
-        if self.recording and t + 1e-9 >= self.next_frame_t:
-            self.capture()
-        for name, n in world.robot_contacts(self.watch).items() if self.watch else ():
-            if n:
-                self.contact_steps[name] = self.contact_steps.get(name, 0) + 1
-
-    def _joint_state(self) -> None:
-        arm = self.session.arm
-        self.writer.write_joint_state(self.session.stamp_ns(), arm.joint_names, arm.joint_positions(), arm.joint_velocities())
-
-    def capture(self) -> Observation:
-        """Record one frame now (colour, depth, camera info, joint state, ground truth)."""
-        import imageio.v3 as iio
-
-        stamp = self.session.stamp_ns()
-        self._joint_state()
-        obs = self.world.observe()
-        self.writer.write_frame(stamp, obs.rgb, depth_to_millimetres(obs.depth), self.world.camera.K)
-        seg = np.zeros(obs.segmentation.shape, dtype=np.uint8)
-        body = obs.segmentation & ((1 << 24) - 1)
-        for uid, label in self.labels.items():
-            seg[(obs.segmentation >= 0) & (body == uid)] = label
-        iio.imwrite(self.gt_dir / "segmentation" / f"{self.frames:06d}.png", seg)
-        poses = {name: self.world.object_pose(name).tolist() for name in self.world.objects}
-        self.gt_frames.append({"index": self.frames, "stamp_ns": stamp, "T_world_object": poses})
-        self.frames += 1
-        self.next_frame_t = self.world.time_s + self.period
-        if self.recording:
-            tool = self.session.arm.tool_pose_world()[:3, 3]
-            self.kept.append(TrackFrame(obs.rgb, obs.depth, tool))
-        return obs
-
-
-# ----------------------------------------------------------------------------- session
 @dataclass
 class ProposalState:
     proposal: Proposal
@@ -103,12 +45,240 @@ class ProposalState:
     notes: list[str] = field(default_factory=list)
 
 
+def run_poking(*, world_dir: Path, proposals_dir: Path, scene: SceneParams, proposal_params: ProposalParams,
+               poking: PokingParams, recording_path: Path, gt_dir: Path, preview_path: Path, log_path: Path,
+               previews_dir: Path, progress: Callable[..., Any], log: logging.Logger) -> dict:
+    """Poke the proposals of ``proposals_dir`` (the ``proposals`` stage's output) in the world
+    of ``world_dir`` (the ``scene`` stage's, with ``world.json``).
+
+    Writes the recording to ``recording_path``, the simulator's ground truth into ``gt_dir``,
+    the first frame with every proposal and poke to ``preview_path``, the poke log (one JSON
+    object per poke attempt) to ``log_path`` and one preview per executed poke into
+    ``previews_dir``. ``progress(total=, desc=, unit=)`` returns a progress bar (``update``,
+    ``close``). Returns the metrics: frames, proposals, pruned and discovered proposal ids,
+    pokes executed and skipped per proposal, protective stops, and the simulator's count of
+    arm contacts with non-target objects and accumulated yaw per object (degrees).
+    """
+    from stages.recording.writer import RecordingWriter
+    from stages.sim.session import open_session
+
+    if scene.robot.backend == "ur_rtde":
+        _refuse_real_robot(scene, log)
+    plane, proposals = _load_proposals(proposals_dir)
+    world_json = world_dir / "world.json"
+    desc = json.loads(world_json.read_text())
+    gt_dir.mkdir(parents=True, exist_ok=True)
+    states = {pr.id: ProposalState(pr) for pr in proposals}
+    with open_session(world_json, scene) as session, RecordingWriter(recording_path) as writer:
+        run = _PokingRun(session, writer, plane, states, scene, proposal_params, poking, gt_dir, previews_dir, log)
+        first_rgb = run.before.rgb
+        proposal_objects = match_proposals(proposals_dir, gt_dir, desc)
+        order = poking_order(np.array([pr.centre for pr in proposals]), plane.corner_world)
+        log.info("poking order: %s", order)
+        bar = progress(total=len(order) * poking.iterations, desc="pokes", unit="poke")
+        run.poke_all(order, proposal_objects, bar)
+        bar.close()
+        rec_frames = run.rec.frames
+        contacts = dict(run.rec.contact_steps)
+        import imageio.v3 as iio
+
+        from stages.perception.previews import draw_proposals
+
+        iio.imwrite(preview_path, draw_proposals(first_rgb, proposals, run.camera, run.world.T_world_cam, plane,
+                                                 run.arrows))
+        write_ground_truth(gt_dir, desc, world_dir, run.rec.gt_frames, proposal_objects, contacts)
+    log_path.write_text(json.dumps(run.entries, indent=2))
+    yaw_acc = accumulated_yaw(run.entries, proposal_objects)
+    return {
+        "frames": rec_frames,
+        "proposals": len(proposals),
+        "pruned": sorted(pid for pid, s in states.items() if s.pruned),
+        "discovered": sorted(pid for pid, s in states.items() if s.moved_once),
+        "pokes_executed": {str(pid): s.executed for pid, s in states.items()},
+        "pokes_skipped": {str(pid): s.skipped for pid, s in states.items()},
+        "protective_stops": sum(s.stopped for s in states.values()),
+        "sim": {"contacts_non_target_steps": contacts, "accumulated_yaw_deg": yaw_acc},
+    }
+
+
+class _PokingRun:
+    """One session's pokes: the simulator and its arm, the recorder, the proposals' states,
+    the poke log (``entries``) and the pokes drawn on the preview (``arrows``).
+
+    Setting up registers the recorder on the physics steps, writes ``/tf_static`` and records
+    the first frame (``before``, the frame every box update starts from)."""
+
+    def __init__(self, session, writer, plane: Plane, states: dict[int, ProposalState], scene: SceneParams,
+                 pp: ProposalParams, poking: PokingParams, gt_dir: Path, previews_dir: Path, log: logging.Logger):
+        from stages.sim.session import robot_base_in_world
+
+        self.session, self.writer, self.plane, self.states = session, writer, plane, states
+        self.scene, self.pp, self.poking, self.previews_dir, self.log = scene, pp, poking, previews_dir, log
+        self.world, self.arm = session.world, session.arm
+        labels = {uid: k + 1 for k, uid in enumerate(self.world.objects.values())}
+        labels[self.world.robot_id] = ROBOT_LABEL
+        self.rec = PokeRecorder(session, writer, scene.camera.fps, scene.robot.joint_state_rate_hz, gt_dir, labels)
+        self.world.on_tick.append(self.rec.tick)
+        self.T_world_base = robot_base_in_world(scene)
+        writer.write_static_transforms(session.stamp_ns(), [
+            ("world", "base_link", make_transform(None, scene.robot.base_xyz)),
+            ("base_link", "base", make_transform(rotation_about_z(np.pi), None)),
+            ("world", "camera_color_optical_frame", self.world.T_world_cam),
+        ])
+        self.camera: PinholeCamera = self.world.camera
+        self.before = self.rec.capture()
+        self.home = np.array(scene.robot.home_q)
+        self.ready = np.array(scene.robot.ready_q)
+        self.arrows: list[tuple[int, np.ndarray, np.ndarray]] = []
+        self.entries: list[dict] = []
+
+    def poke_all(self, order: list[int], proposal_objects: dict[int, str | None], bar) -> None:
+        """Poke the proposals in ``order``; one without a safe poke is tried once more at the end
+        (the others may have moved out of the way)."""
+        queue = deque((pid, 0) for pid in order)  # (proposal, its next poke iteration)
+        deferred: set[int] = set()
+        while queue:
+            pid, first_it = queue.popleft()
+            target_name = proposal_objects.get(pid)
+            for it in range(first_it, self.poking.iterations):
+                outcome = self._poke_once(pid, it, target_name, bar)
+                if outcome == _UNSAFE:
+                    if pid not in deferred:
+                        deferred.add(pid)
+                        queue.append((pid, it))
+                    break
+                if outcome == _DONE:
+                    break
+
+    def _poke_once(self, pid: int, it: int, target_name: str | None, bar) -> str:
+        """Poke ``it`` of proposal ``pid``: choose a safe poke, execute it, update the box."""
+        st = self.states[pid]
+        geom = poke_start_end(st.proposal.corners, self.poking.start_distance, self.poking.poke_distance)
+        chosen, why = self._choose_poke(st, geom)
+        if chosen is None:
+            st.skipped += 1
+            event = {"proposal": pid, "iteration": it, "r_deg": geom.r_deg}
+            self.log.warning("proposal %d poke %d skipped: %s", pid, it, why)
+            self._record_skip(event, why)
+            return _UNSAFE
+        mode, g, s3, e3 = chosen
+        event = {"proposal": pid, "iteration": it, "start": s3.tolist(), "end": e3.tolist(),
+                 "r_deg": g.r_deg, "mode": mode}
+        bar.update(1)
+        if not self._descend(st, event, s3, target_name):
+            return _DONE
+        stopped, after, yaw_change = self._push(st, event, s3, e3)
+        result = self._update_box(st, event, s3, e3, stopped, after, yaw_change)
+        if not result.moved:
+            if not st.moved_once:
+                st.pruned = True
+                self.log.info("proposal %d did not move: negative, pruned", pid)
+                self.writer.write_poke_event(self.session.stamp_ns(), {**event, "phase": "pruned"})
+            return _DONE
+        st.moved_once = True
+        st.proposal = Proposal(pid, result.points, result.corners, st.proposal.height_m)
+        return _NEXT
+
+    def _choose_poke(self, st: ProposalState, geom) -> tuple[tuple | None, str]:
+        """The first safe candidate poke as (mode, geometry, start (3,), end (3,)) with the tool
+        height above the plane, or None and why each candidate is unsafe."""
+        poking, plane = self.poking, self.plane
+        reasons = []
+        for mode, g in candidate_pokes(geom, st.proposal.corners, poking.shortened_pokes):
+            s3 = np.r_[g.start, _plane_z(plane, g.start) + poking.tool_height_m]
+            e3 = np.r_[g.end, _plane_z(plane, g.end) + poking.tool_height_m]
+            ok, why = _check_poke(self.arm, st, self.states, s3, e3, plane, self.pp, poking, self.scene, self.ready,
+                                  self.world.T_world_cam, g.contact, self.camera)
+            if ok:
+                return (mode, g, s3, e3), ""
+            reasons.append(f"{mode}: {why}")
+        return None, "; ".join(reasons)
+
+    def _record_skip(self, event: dict, why: str) -> None:
+        self.writer.write_poke_event(self.session.stamp_ns(), {**event, "phase": "skipped", "reason": why})
+        self.entries.append({**event, "status": "skipped", "reason": why})
+
+    def _descend(self, st: ProposalState, event: dict, s3: np.ndarray, target_name: str | None) -> bool:
+        """Move above the start point ``s3`` and down to it. False (the poke is skipped, the arm
+        back home) if the descent is stopped by something the boxes did not show."""
+        arm, poking = self.arm, self.poking
+        T_world_base_inv = np.linalg.inv(self.T_world_base)
+        above = T_world_base_inv @ _tool_pose(np.r_[s3[:2], s3[2] - poking.tool_height_m + poking.approach_height_m])
+        q_above, _, _ = arm.inverse_kinematics(above, self.ready)
+        self.rec.watch = [n for n in self.world.objects if n != target_name]  # counted until the arm is home
+        arm.move_joints(q_above, poking.joint_speed, poking.joint_accel)
+        try:
+            arm.move_linear(T_world_base_inv @ _tool_pose(s3), poking.approach_speed, poking.linear_accel)
+        except RobotError as exc:  # the descent met something the boxes did not show
+            why = f"the tool's descent to the start point was stopped: {exc}"
+            self.log.warning("proposal %d poke %d skipped: %s", event["proposal"], event["iteration"], why)
+            st.skipped += 1
+            self._record_skip(event, why)
+            _lift_clear(arm, self.T_world_base, s3, poking, self.log)
+            arm.move_joints(self.home, poking.joint_speed, poking.joint_accel)
+            self.rec.watch = []
+            self.before = self.rec.capture()
+            return False
+        return True
+
+    def _push(self, st: ProposalState, event: dict, s3: np.ndarray, e3: np.ndarray):
+        """Push from ``s3`` to ``e3`` while recording, lift, go home and record the frame after:
+        (whether a protective stop ended the push, that frame, each object's yaw change (deg))."""
+        arm, poking, world = self.arm, self.poking, self.world
+        T_world_base_inv = np.linalg.inv(self.T_world_base)
+        self.writer.write_poke_event(self.session.stamp_ns(), {**event, "phase": "start"})
+        self.rec.start()
+        stopped = False
+        yaw_before = {n: yaw_of(world.object_pose(n)[:3, :3]) for n in world.objects}
+        try:
+            arm.move_linear(T_world_base_inv @ _tool_pose(e3), poking.push_speed, poking.linear_accel)
+        except RobotError as exc:
+            stopped = True
+            st.stopped += 1
+            self.log.warning("proposal %d poke %d: %s", event["proposal"], event["iteration"], exc)
+        world.settle(poking.settle_s)
+        _lift_clear(arm, self.T_world_base, s3, poking, self.log)
+        self.rec.stop()
+        self.writer.write_poke_event(self.session.stamp_ns(), {**event, "phase": "end", "protective_stop": stopped})
+        arm.move_joints(self.home, poking.joint_speed, poking.joint_accel)
+        self.rec.watch = []
+        world.settle(0.2)
+        after = self.rec.capture()
+        st.executed += 1
+        self.arrows.append((event["proposal"], s3, e3))
+        yaw_change = {n: float(np.degrees(_wrap(yaw_of(world.object_pose(n)[:3, :3]) - yaw_before[n])))
+                      for n in world.objects}
+        return stopped, after, yaw_change
+
+    def _update_box(self, st: ProposalState, event: dict, s3: np.ndarray, e3: np.ndarray, stopped: bool, after,
+                    yaw_change: dict[str, float]):
+        """Track the proposal from the frame before the poke through the recorded ones to
+        ``after``, log the poke and save its preview; the tracking result."""
+        pid, it = event["proposal"], event["iteration"]
+        rec, camera, T_world_cam = self.rec, self.camera, self.world.T_world_cam
+        sequence = [TrackFrame(self.before.rgb, self.before.depth), *rec.kept, TrackFrame(after.rgb, after.depth)]
+        result = track_proposal(st.proposal, sequence, camera, T_world_cam, self.plane, self.pp, self.poking.track,
+                                tool_radius=self.scene.robot.pusher.radius_m + 0.02)
+        entry = {**event, "status": "stopped" if stopped else "executed", "moved": result.moved,
+                 "moving_pixels": result.moving_pixels, "translation_m": result.translation_m,
+                 "rotation_deg": result.rotation_deg, "flow_inliers": result.flow_inliers,
+                 "icp_fitness": result.icp_fitness, "frame_after": rec.frames - 1,
+                 "sim_yaw_change_deg": yaw_change}
+        self.entries.append(entry)
+        _save_poke_preview(self.previews_dir / f"{len(self.entries):02d}_proposal{pid}_poke{it}.png", after.rgb,
+                           [st.proposal, Proposal(pid, result.points, result.corners, st.proposal.height_m)],
+                           camera, T_world_cam, (pid, s3, e3))
+        self.before = after
+        return result
+
+
 def _load_proposals(folder: Path) -> tuple[Plane, list[Proposal]]:
     plane = Plane.from_dict(json.loads((folder / "plane.json").read_text()))
     points = np.load(folder / "points.npz")
     props = []
     for d in json.loads((folder / "proposals.json").read_text()):
-        props.append(Proposal(d["id"], points[f"proposal_{d['id']}"].astype(np.float64), np.array(d["corners"]), d["height_m"]))
+        props.append(Proposal(d["id"], points[f"proposal_{d['id']}"].astype(np.float64), np.array(d["corners"]),
+                              d["height_m"]))
     return plane, props
 
 
@@ -121,162 +291,8 @@ def _tool_pose(xyz: np.ndarray) -> np.ndarray:
     return make_transform(TOOL_DOWN, xyz)
 
 
-def run_poking(ctx) -> None:
-    from stages.recording.mcap_io import RecordingWriter
-    from stages.sim.session import open_session
-
-    scene: SceneParams = ctx.params.scene
-    pp: ProposalParams = ctx.params.proposals
-    poking: PokingParams = ctx.params.poking
-    if scene.robot.backend == "ur_rtde":
-        _refuse_real_robot(scene, ctx.log)
-    plane, proposals = _load_proposals(ctx.inputs["proposals"])
-    world_json = ctx.inputs["world"] / "world.json"
-    desc = json.loads(world_json.read_text())
-    gt_dir = ctx.outputs["gt"]
-    gt_dir.mkdir(parents=True, exist_ok=True)
-    log: list[dict] = []
-    states = {pr.id: ProposalState(pr) for pr in proposals}
-    with open_session(world_json, scene) as session, RecordingWriter(ctx.outputs["recording"]) as writer:
-        world, arm = session.world, session.arm
-        labels = {uid: k + 1 for k, uid in enumerate(world.objects.values())}
-        labels[world.robot_id] = ROBOT_LABEL
-        rec = PokeRecorder(session, writer, scene.camera.fps, scene.robot.joint_state_rate_hz, gt_dir, labels)
-        world.on_tick.append(rec.tick)
-        from stages.sim.session import robot_base_in_world
-
-        T_world_base = robot_base_in_world(scene)
-        writer.write_static_transforms(session.stamp_ns(), [
-            ("world", "base_link", make_transform(None, scene.robot.base_xyz)),
-            ("base_link", "base", make_transform(rotation_about_z(np.pi), None)),
-            ("world", "camera_color_optical_frame", world.T_world_cam),
-        ])
-        camera: PinholeCamera = world.camera
-        before = rec.capture()
-        first_rgb = before.rgb
-        proposal_objects = _match_proposals(ctx.inputs["proposals"], gt_dir, desc)
-        order = poking_order(np.array([pr.centre for pr in proposals]), plane.corner_world)
-        ctx.log.info("poking order: %s", order)
-        home = np.array(scene.robot.home_q)
-        ready = np.array(scene.robot.ready_q)
-        arrows = []
-        total = len(order) * poking.iterations
-        bar = ctx.progress(total=total, desc="pokes", unit="poke")
-        queue = deque((pid, 0) for pid in order)  # (proposal, its next poke iteration)
-        deferred: set[int] = set()
-        while queue:
-            pid, first_it = queue.popleft()
-            st = states[pid]
-            target_name = proposal_objects.get(pid)
-            for it in range(first_it, poking.iterations):
-                geom = poke_start_end(st.proposal.corners, poking.start_distance, poking.poke_distance)
-                chosen, reasons = None, []
-                for mode, g in candidate_pokes(geom, st.proposal.corners, poking.shortened_pokes):
-                    s3 = np.r_[g.start, _plane_z(plane, g.start) + poking.tool_height_m]
-                    e3 = np.r_[g.end, _plane_z(plane, g.end) + poking.tool_height_m]
-                    ok, why = _check_poke(arm, st, states, s3, e3, plane, pp, poking, scene, ready, world.T_world_cam,
-                                          g.contact, camera)
-                    if ok:
-                        chosen = (mode, g, s3, e3)
-                        break
-                    reasons.append(f"{mode}: {why}")
-                if chosen is None:
-                    why = "; ".join(reasons)
-                    st.skipped += 1
-                    event = {"proposal": pid, "iteration": it, "r_deg": geom.r_deg}
-                    ctx.log.warning("proposal %d poke %d skipped: %s", pid, it, why)
-                    writer.write_poke_event(session.stamp_ns(), {**event, "phase": "skipped", "reason": why})
-                    log.append({**event, "status": "skipped", "reason": why})
-                    if pid not in deferred:  # the others may move out of the way: try once more at the end
-                        deferred.add(pid)
-                        queue.append((pid, it))
-                    break
-                mode, g, s3, e3 = chosen
-                event = {"proposal": pid, "iteration": it, "start": s3.tolist(), "end": e3.tolist(),
-                         "r_deg": g.r_deg, "mode": mode}
-                bar.update(1)
-                T_world_base_inv = np.linalg.inv(T_world_base)
-                above = T_world_base_inv @ _tool_pose(np.r_[s3[:2], s3[2] - poking.tool_height_m + poking.approach_height_m])
-                q_above, _, _ = arm.inverse_kinematics(above, ready)
-                rec.watch = [n for n in world.objects if n != target_name]  # counted until the arm is home
-                arm.move_joints(q_above, poking.joint_speed, poking.joint_accel)
-                try:
-                    arm.move_linear(T_world_base_inv @ _tool_pose(s3), poking.approach_speed, poking.linear_accel)
-                except RobotError as exc:  # the descent met something the boxes did not show
-                    why = f"the tool's descent to the start point was stopped: {exc}"
-                    ctx.log.warning("proposal %d poke %d skipped: %s", pid, it, why)
-                    st.skipped += 1
-                    writer.write_poke_event(session.stamp_ns(), {**event, "phase": "skipped", "reason": why})
-                    log.append({**event, "status": "skipped", "reason": why})
-                    _lift_clear(arm, T_world_base, s3, poking, ctx.log)
-                    arm.move_joints(home, poking.joint_speed, poking.joint_accel)
-                    rec.watch = []
-                    before = rec.capture()
-                    break
-                writer.write_poke_event(session.stamp_ns(), {**event, "phase": "start"})
-                rec.start()
-                stopped = False
-                yaw_before = {n: yaw_of(world.object_pose(n)[:3, :3]) for n in world.objects}
-                try:
-                    arm.move_linear(T_world_base_inv @ _tool_pose(e3), poking.push_speed, poking.linear_accel)
-                except RobotError as exc:
-                    stopped = True
-                    st.stopped += 1
-                    ctx.log.warning("proposal %d poke %d: %s", pid, it, exc)
-                world.settle(poking.settle_s)
-                _lift_clear(arm, T_world_base, s3, poking, ctx.log)
-                rec.stop()
-                writer.write_poke_event(session.stamp_ns(), {**event, "phase": "end", "protective_stop": stopped})
-                arm.move_joints(home, poking.joint_speed, poking.joint_accel)
-                rec.watch = []
-                world.settle(0.2)
-                after = rec.capture()
-                st.executed += 1
-                arrows.append((pid, s3, e3))
-                yaw_change = {n: float(np.degrees(_wrap(yaw_of(world.object_pose(n)[:3, :3]) - yaw_before[n])))
-                              for n in world.objects}
-                sequence = [TrackFrame(before.rgb, before.depth), *rec.kept, TrackFrame(after.rgb, after.depth)]
-                result = track_proposal(st.proposal, sequence, camera, world.T_world_cam, plane, pp, poking.track,
-                                        tool_radius=scene.robot.pusher.radius_m + 0.02)
-                entry = {**event, "status": "stopped" if stopped else "executed", "moved": result.moved,
-                         "moving_pixels": result.moving_pixels, "translation_m": result.translation_m,
-                         "rotation_deg": result.rotation_deg, "flow_inliers": result.flow_inliers,
-                         "icp_fitness": result.icp_fitness, "frame_after": rec.frames - 1,
-                         "sim_yaw_change_deg": yaw_change}
-                log.append(entry)
-                _save_poke_preview(ctx.workdir / "pokes" / f"{len(log):02d}_proposal{pid}_poke{it}.png", after.rgb,
-                                   [st.proposal, Proposal(pid, result.points, result.corners, st.proposal.height_m)],
-                                   camera, world.T_world_cam, (pid, s3, e3))
-                before = after
-                if not result.moved:
-                    if not st.moved_once:
-                        st.pruned = True
-                        ctx.log.info("proposal %d did not move: negative, pruned", pid)
-                        writer.write_poke_event(session.stamp_ns(), {**event, "phase": "pruned"})
-                    break
-                st.moved_once = True
-                st.proposal = Proposal(pid, result.points, result.corners, st.proposal.height_m)
-        bar.close()
-        rec_frames = rec.frames
-        contacts = dict(rec.contact_steps)
-        from stages.perception.previews import draw_proposals
-
-        import imageio.v3 as iio
-
-        iio.imwrite(ctx.outputs["preview"], draw_proposals(first_rgb, proposals, camera, world.T_world_cam, plane, arrows))
-        _write_gt(gt_dir, desc, ctx.inputs["world"], rec.gt_frames, proposal_objects, states, contacts, log)
-    ctx.outputs["log"].write_text(json.dumps(log, indent=2))
-    yaw_acc = _accumulated_yaw(log, proposal_objects)
-    ctx.metrics.update({
-        "frames": rec_frames,
-        "proposals": len(proposals),
-        "pruned": sorted(pid for pid, s in states.items() if s.pruned),
-        "discovered": sorted(pid for pid, s in states.items() if s.moved_once),
-        "pokes_executed": {str(pid): s.executed for pid, s in states.items()},
-        "pokes_skipped": {str(pid): s.skipped for pid, s in states.items()},
-        "protective_stops": sum(s.stopped for s in states.values()),
-        "sim": {"contacts_non_target_steps": contacts, "accumulated_yaw_deg": yaw_acc},
-    })
+def _wrap(a: float) -> float:
+    return float((a + np.pi) % (2 * np.pi) - np.pi)
 
 
 def _lift_clear(arm, T_world_base: np.ndarray, start: np.ndarray, poking: PokingParams, log) -> None:
@@ -313,19 +329,6 @@ def _save_poke_preview(path: Path, rgb, boxes: list[Proposal], camera, T_world_c
              Proposal(boxes[1].id + 1, boxes[1].points, boxes[1].corners, boxes[1].height_m)]
     iio.imwrite(path, draw_proposals(rgb, shown, camera, T_world_cam, None, [arrow]))
 
-
-def _wrap(a: float) -> float:
-    return float((a + np.pi) % (2 * np.pi) - np.pi)
-
-
-def _accumulated_yaw(log: list[dict], proposal_objects: dict[int, str | None]) -> dict[str, float]:
-    """Per object: the sum of |yaw change| over the pokes of its proposal (simulator truth)."""
-    out: dict[str, float] = {}
-    for e in log:
-        name = proposal_objects.get(e["proposal"])
-        if name and "sim_yaw_change_deg" in e:
-            out[name] = out.get(name, 0.0) + abs(e["sim_yaw_change_deg"][name])
-    return out
 
 
 def _check_poke(arm, st: ProposalState, states: dict[int, ProposalState], s3, e3, plane: Plane,
@@ -365,41 +368,6 @@ def _check_poke(arm, st: ProposalState, states: dict[int, ProposalState], s3, e3
             return False, f"the arm cannot reach {np.round(w, 3).tolist()}: {why}"
         seed, _, _ = arm.inverse_kinematics(T_base_world @ _tool_pose(w), seed)
     return True, ""
-
-
-def _match_proposals(proposals_dir: Path, gt_dir: Path, desc: dict) -> dict[int, str | None]:
-    """Proposal id -> the simulated object most of its first-frame pixels belong to."""
-    import imageio.v3 as iio
-
-    labels = iio.imread(proposals_dir / "labels.png")
-    seg = iio.imread(gt_dir / "segmentation" / "000000.png")
-    names = [o["name"] for o in desc["objects"]]
-    out: dict[int, str | None] = {}
-    for pid in range(1, int(labels.max()) + 1):
-        vals = seg[labels == pid]
-        vals = vals[(vals > 0) & (vals != ROBOT_LABEL)]
-        out[pid - 1] = names[int(np.bincount(vals).argmax()) - 1] if vals.size else None
-    return out
-
-
-def _write_gt(gt_dir: Path, desc: dict, world_dir: Path, frames: list[dict], proposal_objects: dict,
-              states: dict, contacts: dict, log: list[dict]) -> None:
-    objs = []
-    for k, o in enumerate(desc["objects"]):
-        src = (world_dir / o["model"]).parent
-        dst = gt_dir / "objects" / o["name"]
-        shutil.copytree(src, dst, ignore=shutil.ignore_patterns("*.urdf"))
-        objs.append({"name": o["name"], "label": k + 1, "movable": not o["fixed"], "model": f"objects/{o['name']}/model.obj"})
-    gt = {
-        "note": "simulator ground truth: only evaluation stages may read this",
-        "segmentation": "segmentation/%06d.png: 0 background, k = objects[k-1].label, 255 robot",
-        "objects": objs,
-        "proposals": {str(pid): {"object": name, "movable": bool(name) and not next(
-            o["fixed"] for o in desc["objects"] if o["name"] == name)} for pid, name in proposal_objects.items()},
-        "contacts_non_target_steps": contacts,
-    }
-    (gt_dir / "gt.json").write_text(json.dumps(gt, indent=2))
-    (gt_dir / "poses.json").write_text(json.dumps({"frames": frames}))
 
 
 def _refuse_real_robot(scene: SceneParams, log) -> None:

@@ -11,6 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pipeline.params import positive
+
 
 class RobotError(RuntimeError):
     """The robot refused, could not be reached, or a command would leave the safe envelope."""
@@ -41,10 +43,10 @@ class Workspace:
 class MotionLimits:
     """Speed and acceleration limits for Cartesian (m/s, m/s^2) and joint (rad/s, rad/s^2) moves."""
 
-    max_linear_speed: float = 0.25
-    max_linear_accel: float = 0.5
-    max_joint_speed: float = 1.0
-    max_joint_accel: float = 1.5
+    max_linear_speed: float = positive(0.25)
+    max_linear_accel: float = positive(0.5)
+    max_joint_speed: float = positive(1.0)
+    max_joint_accel: float = positive(1.5)
 
     def check_linear(self, speed: float, accel: float) -> None:
         if not (0 < speed <= self.max_linear_speed) or not (0 < accel <= self.max_linear_accel):

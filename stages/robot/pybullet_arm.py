@@ -78,7 +78,8 @@ class PybulletArm(RobotArm):
         return self.T_base_world @ self.tool_pose_world()
 
     # -- kinematics -------------------------------------------------------------------
-    def inverse_kinematics(self, T_base_tool: np.ndarray, seed_q: np.ndarray | None = None) -> tuple[np.ndarray, float, float]:
+    def inverse_kinematics(self, T_base_tool: np.ndarray,
+                           seed_q: np.ndarray | None = None) -> tuple[np.ndarray, float, float]:
         """Joint angles reaching ``T_base_tool``, with the position (m) and angle (rad) errors
         of the solution. The solver starts from ``seed_q`` (default: the current joints)."""
         p, cid = self.p, self.world.cid
@@ -139,7 +140,9 @@ class PybulletArm(RobotArm):
             err = float(np.linalg.norm(self.tool_pose()[:3, 3] - T[:3, 3]))
             if err > self.tracking_stop_m:
                 self.stop()
-                raise ProtectiveStop(f"protective stop: the tool is {err * 1000:.0f} mm off its path (blocked by contact)")
+                raise ProtectiveStop(
+                    f"protective stop: the tool is {err * 1000:.0f} mm off its path (blocked by contact)"
+                )
         self._settle(q_prev)
 
     def move_joints(self, q: np.ndarray, speed: float, accel: float) -> None:

@@ -10,6 +10,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+from pipeline.params import non_negative, positive
+
 UR5_URDF = "example-robot-data/robots/ur_description/urdf/ur5_robot.urdf"
 TIP_LINK = "pusher_tip"
 #: the UR controller's base frame ("base" in the URDF) is base_link turned by pi about z;
@@ -22,9 +24,9 @@ UR5_JOINTS = [
 
 @dataclass
 class PusherParams:
-    length_m: float = 0.16
-    radius_m: float = 0.012
-    friction: float = 0.9  # a rubber tip: the contact sticks instead of sliding off
+    length_m: float = positive(0.16)
+    radius_m: float = positive(0.012)
+    friction: float = non_negative(0.9)  # a rubber tip: the contact sticks instead of sliding off
 
 
 def robot_share_dir() -> Path:

@@ -12,18 +12,20 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pipeline.params import non_negative, positive, share
+
 
 @dataclass
 class DepthNoiseParams:
     enabled: bool = True
-    axial_sigma_m: float = 0.0012  # sigma(z) = a + b (z - 0.4)^2, metres
-    axial_sigma_quadratic: float = 0.0019
-    quantisation_per_m2: float = 0.0015  # disparity step: c * z^2 metres
-    edge_jump_m: float = 0.02  # a neighbour this much farther or nearer is an edge
-    edge_dropout: float = 0.7  # probability an edge pixel has no measurement
-    random_dropout: float = 0.002
-    min_range_m: float = 0.3
-    max_range_m: float = 4.0
+    axial_sigma_m: float = non_negative(0.0012)  # sigma(z) = a + b (z - 0.4)^2, metres
+    axial_sigma_quadratic: float = non_negative(0.0019)
+    quantisation_per_m2: float = non_negative(0.0015)  # disparity step: c * z^2 metres
+    edge_jump_m: float = non_negative(0.02)  # a neighbour this much farther or nearer is an edge
+    edge_dropout: float = share(0.7)  # probability an edge pixel has no measurement
+    random_dropout: float = share(0.002)  # probability any pixel has no measurement
+    min_range_m: float = non_negative(0.3)
+    max_range_m: float = positive(4.0)
 
 
 def apply_depth_noise(depth: np.ndarray, params: DepthNoiseParams, rng: np.random.Generator) -> np.ndarray:

@@ -15,6 +15,7 @@ from typing import Literal
 
 import numpy as np
 
+from pipeline.params import choice, non_negative, positive
 from stages.geometry.transforms import make_transform
 
 
@@ -23,21 +24,20 @@ class ObjectSpec:
     """One object of a scene (config ``scene.objects[i]``)."""
 
     name: str = "object"
-    shape: Literal["mesh", "box", "cylinder"] = "mesh"
+    shape: Literal["mesh", "box", "cylinder"] = choice("mesh", "mesh", "box", "cylinder")
     mesh: str = ""  # OBJ path, absolute or relative to pybullet_data
-    scale: float = 1.0
+    scale: float = positive(1.0)
     upright_rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)  # makes the mesh stand on +z
-    size: tuple[float, float, float] = (0.1, 0.1, 0.1)  # box extents, or cylinder (d, d, h), metres
-    texture: Literal["model", "procedural"] = "procedural"
-    texture_seed: int = 0
-    mass_kg: float = 0.15
-    friction: float = 0.5
-    # torque arms (m) of the contact's rolling and spinning friction, pybullet's. At 1e-4 m
-    # rolling friction the default scene's round-bottomed duck never stopped rocking: at rest,
-    # untouched, it turned 0.48 deg and slid 0.16 mm in 36 s, and 1.0 deg over the 360 frames
-    # before its first push (the box, 0.24 deg). At 2e-3 m: 0.003 deg (1e-3 m still 0.47 deg)
-    rolling_friction: float = 0.002
-    spinning_friction: float = 0.001
+    size: tuple[float, float, float] = positive((0.1, 0.1, 0.1))  # box extents, or cylinder (d, d, h), metres
+    texture: Literal["model", "procedural"] = choice("procedural", "model", "procedural")
+    texture_seed: int = non_negative(0)
+    mass_kg: float = positive(0.15)
+    friction: float = non_negative(0.5)
+    # torque arms (m) of the contact's rolling and spinning friction, pybullet's. Too little
+    # rolling friction leaves a round-bottomed object (the duck) rocking and turning at rest,
+    # untouched, a drift no real object has and no tracker can see
+    rolling_friction: float = non_negative(0.002)
+    spinning_friction: float = non_negative(0.001)
     fixed: bool = False  # fixed to the table: poking must prune it
 
 
@@ -132,7 +132,8 @@ def prepare_object(spec: ObjectSpec, out_dir: Path) -> PreparedObject:
     d = Path(out_dir) / spec.name
     d.mkdir(parents=True, exist_ok=True)
     mesh = load_spec_mesh(spec)
-    if spec.texture == "model" and isinstance(mesh.visual, trimesh.visual.TextureVisuals) and mesh.visual.uv is not None:
+    if (spec.texture == "model" and isinstance(mesh.visual, trimesh.visual.TextureVisuals)
+            and mesh.visual.uv is not None):
         image = mesh.visual.material.image
         textured = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
         uv = np.asarray(mesh.visual.uv)
@@ -146,7 +147,8 @@ def prepare_object(spec: ObjectSpec, out_dir: Path) -> PreparedObject:
     (d / "model.urdf").write_text(_object_urdf(spec, inertia))
     ext = (mesh.bounds[1] - mesh.bounds[0]).tolist()
     radius = float(np.max(np.linalg.norm(mesh.vertices[:, :2], axis=1)))
-    return PreparedObject(spec.name, d / "model.urdf", d / "model.obj", spec.fixed, float(-mesh.bounds[0][2]), radius, ext)
+    return PreparedObject(spec.name, d / "model.urdf", d / "model.obj", spec.fixed, float(-mesh.bounds[0][2]), radius,
+                          ext)
 
 
 def _write_textured_obj(d: Path, vertices, faces, uv, texture: np.ndarray) -> None:
@@ -164,7 +166,9 @@ def _write_textured_obj(d: Path, vertices, faces, uv, texture: np.ndarray) -> No
 
 
 def _object_urdf(spec: ObjectSpec, inertia: np.ndarray) -> str:
-    I = inertia
+    m = inertia
+    moments = (f'ixx="{m[0, 0]:.6g}" ixy="{m[0, 1]:.6g}" ixz="{m[0, 2]:.6g}" '
+               f'iyy="{m[1, 1]:.6g}" iyz="{m[1, 2]:.6g}" izz="{m[2, 2]:.6g}"')
     if spec.shape == "box":
         collision = f'<box size="{spec.size[0]} {spec.size[1]} {spec.size[2]}"/>'
     elif spec.shape == "cylinder":
@@ -182,7 +186,7 @@ def _object_urdf(spec: ObjectSpec, inertia: np.ndarray) -> str:
     <inertial>
       <origin xyz="0 0 0" rpy="0 0 0"/>
       <mass value="{spec.mass_kg}"/>
-      <inertia ixx="{I[0, 0]:.6g}" ixy="{I[0, 1]:.6g}" ixz="{I[0, 2]:.6g}" iyy="{I[1, 1]:.6g}" iyz="{I[1, 2]:.6g}" izz="{I[2, 2]:.6g}"/>
+      <inertia {moments}/>
     </inertial>
     <visual>
       <origin xyz="0 0 0" rpy="0 0 0"/>

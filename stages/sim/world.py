@@ -15,6 +15,7 @@ from typing import Callable, Literal
 
 import numpy as np
 
+from pipeline.params import choice, non_negative, positive
 from stages.geometry.camera import PinholeCamera, gl_view_matrix, linearize_gl_depth
 from stages.sim.depth_noise import DepthNoiseParams, apply_depth_noise
 from stages.geometry.transforms import pose_to_transform, transform_to_pose
@@ -25,30 +26,30 @@ from stages.robot.ur5_model import UR5_URDF, PusherParams
 # ----------------------------------------------------------------------------- params
 @dataclass
 class TableParams:
-    size_m: tuple[float, float, float] = (0.9, 1.1, 0.05)  # x, y, thickness
-    centre_xy: tuple[float, float] = (0.5, 0.0)
-    friction: float = 0.5
-    texture_seed: int = 7
+    size_m: tuple[float, float, float] = positive((0.9, 1.1, 0.05))  # x, y, thickness (m)
+    centre_xy: tuple[float, float] = (0.5, 0.0)  # world x, y (m)
+    friction: float = non_negative(0.5)
+    texture_seed: int = non_negative(7)
 
 
 @dataclass
 class CameraParams:
     """A Kinect-like RGB-D camera. The paper records 1344x648; the default is half of that."""
 
-    width: int = 672
-    height: int = 324
-    fx: float = 560.0
-    fy: float = 560.0
+    width: int = positive(672)  # pixels
+    height: int = positive(324)
+    fx: float = positive(560.0)  # focal lengths, pixels
+    fy: float = positive(560.0)
     position: tuple[float, float, float] = (1.08, 0.0, 0.56)  # world frame, metres
     look_at: tuple[float, float, float] = (0.52, 0.0, 0.0)
-    near_m: float = 0.1
-    far_m: float = 3.0
-    fps: float = 10.0
+    near_m: float = positive(0.1)  # the renderer's clipping planes
+    far_m: float = positive(3.0)
+    fps: float = positive(10.0)  # frames per second while objects move
 
 
 @dataclass
 class RobotParams:
-    backend: Literal["pybullet", "ur_rtde"] = "pybullet"
+    backend: Literal["pybullet", "ur_rtde"] = choice("pybullet", "pybullet", "ur_rtde")
     urdf: str = UR5_URDF
     base_xyz: tuple[float, float, float] = (0.0, 0.0, 0.0)  # robot base in the world frame
     pusher: PusherParams = field(default_factory=PusherParams)
@@ -56,17 +57,17 @@ class RobotParams:
     home_q: tuple[float, float, float, float, float, float] = (0.0, -2.2, 1.9, -1.27, -1.5708, 0.0)
     # above the table with the tool down: the seed of every inverse kinematics query
     ready_q: tuple[float, float, float, float, float, float] = (0.0, -1.6, 2.0, -1.97, -1.5708, 0.0)
-    joint_state_rate_hz: float = 50.0
-    max_linear_speed: float = 0.25
-    max_linear_accel: float = 1.0
-    max_joint_speed: float = 1.5
-    max_joint_accel: float = 3.0
+    joint_state_rate_hz: float = positive(50.0)
+    max_linear_speed: float = positive(0.25)  # m/s
+    max_linear_accel: float = positive(1.0)  # m/s^2
+    max_joint_speed: float = positive(1.5)  # rad/s
+    max_joint_accel: float = positive(3.0)  # rad/s^2
     # in the UR controller's base frame (URDF "base": x points away from the table here)
     workspace_min: tuple[float, float, float] = (-0.95, -0.7, -0.02)
     workspace_max: tuple[float, float, float] = (0.3, 0.7, 0.8)
-    tracking_stop_m: float = 0.015  # deviation that triggers a protective stop
+    tracking_stop_m: float = positive(0.015)  # deviation that triggers a protective stop
     host: str = "192.168.1.10"  # ur_rtde backend
-    connect_timeout_s: float = 5.0
+    connect_timeout_s: float = positive(5.0)
     dry_run: bool = False
 
 
@@ -74,20 +75,20 @@ class RobotParams:
 class PlacementParams:
     region_min: tuple[float, float] = (0.35, -0.3)  # world x, y, metres
     region_max: tuple[float, float] = (0.75, 0.3)
-    min_gap_m: float = 0.06  # free space between bird's-eye-view footprints
-    max_tries: int = 2000
+    min_gap_m: float = non_negative(0.06)  # free space between bird's-eye-view footprints
+    max_tries: int = positive(2000)  # random positions tried per object
 
 
 @dataclass
 class PhysicsParams:
-    timestep_s: float = 1.0 / 240.0
-    solver_iterations: int = 50
-    settle_s: float = 1.0
+    timestep_s: float = positive(1.0 / 240.0)
+    solver_iterations: int = positive(50)
+    settle_s: float = non_negative(1.0)  # the objects settle this long before anything is recorded
 
 
 @dataclass
 class SceneParams:
-    seed: int = 0
+    seed: int = non_negative(0)  # placement and depth noise
     objects: list[ObjectSpec] = field(default_factory=list)
     table: TableParams = field(default_factory=TableParams)
     camera: CameraParams = field(default_factory=CameraParams)
