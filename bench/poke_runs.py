@@ -20,8 +20,8 @@ def poke_cmd() -> list[str]:
 
 
 def run_versions(stdout: str) -> dict[str, str]:
-    """Stage -> version from a `poke run`'s report. `poke show` takes no config, so a
-    benchmark that ran with `-c`/`-s` finds its own versions here."""
+    """Stage -> version from a `poke run`'s report (the versions that run used or made; after
+    `--force`, the new one, which `poke show -c/-s` would not single out)."""
     return {line.split()[0]: line.split()[1] for line in stdout.splitlines()
             if line.startswith("  ") and len(line.split()) >= 3}
 

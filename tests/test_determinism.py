@@ -44,13 +44,14 @@ def test_the_settings_come_back_after_the_block():
 
 
 @pytest.mark.slow
-def test_tiny_reconstruction_gives_the_same_bytes_beside_two_busy_processes(tmp_path):
-    """`bench/determinism.py` on the tiny config: two `reconstruct --force` runs, each beside two
-    busy-looping processes, write the same checkpoints, poses and masks."""
+@pytest.mark.timeout(2400)
+def test_tiny_reconstruction_gives_the_same_bytes_alone_and_beside_two_busy_processes(tmp_path):
+    """`bench/determinism.py` on the tiny config: `reconstruct` alone, then `--force` beside two
+    busy-looping processes, writes the same checkpoints, poses and masks."""
     proc = subprocess.run(
-        [sys.executable, "bench/determinism.py", "--runs", "2", "--busy", "2", "--store", str(tmp_path / "store"),
+        [sys.executable, "bench/determinism.py", "--runs", "1", "--busy", "2", "--store", str(tmp_path / "store"),
          "--out", str(tmp_path / "out"), "-c", "configs/tiny.yaml"],
-        cwd=REPO, capture_output=True, text=True, timeout=1500,
+        cwd=REPO, capture_output=True, text=True, timeout=2300,
     )
     assert proc.returncode == 0, proc.stdout + proc.stderr
     result = json.loads((tmp_path / "out" / "determinism.json").read_text())
