@@ -1,5 +1,4 @@
-"""Stage ``masks``: initial per-object masks from optical flow (``stages/perception/motion_masks.py``).
-"""
+"""Stage ``masks``: initial per-object masks from optical flow (``stages.perception.motion_masks``)."""
 
 from __future__ import annotations
 

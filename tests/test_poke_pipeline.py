@@ -81,12 +81,13 @@ def test_tiny_chain_discovers_the_object_and_records_ros2(tiny_store):
 
 
 @pytest.mark.slow
-def test_recording_is_byte_identical_when_rerun(tiny_store):
-    first = Path(_show(tiny_store, "poke")["path"]) / "recording.mcap"
+def test_recording_and_poke_log_are_byte_identical_when_rerun(tiny_store):
+    first = Path(_show(tiny_store, "poke")["path"])
     _poke(tiny_store, "run", "poke", "--force", *TINY)
-    second = Path(_show(tiny_store, "poke")["path"]) / "recording.mcap"
+    second = Path(_show(tiny_store, "poke")["path"])
     assert first != second
-    assert first.read_bytes() == second.read_bytes()
+    for name in ("recording.mcap", "poke_log.json"):
+        assert (first / name).read_bytes() == (second / name).read_bytes(), name
 
 
 @pytest.mark.slow

@@ -17,6 +17,7 @@ from typing import Any, Callable
 import numpy as np
 
 from stages.geometry.camera import PinholeCamera
+from stages.geometry.registration import one_openmp_thread
 from stages.geometry.transforms import make_transform, rotation_about_z, yaw_of
 from stages.perception.discovery import Plane, Proposal, ProposalParams, TrackFrame, track_proposal
 from stages.poking.ground_truth import ROBOT_LABEL, accumulated_yaw, match_proposals, write_ground_truth
@@ -257,8 +258,9 @@ class _PokingRun:
         pid, it = event["proposal"], event["iteration"]
         rec, camera, T_world_cam = self.rec, self.camera, self.world.T_world_cam
         sequence = [TrackFrame(self.before.rgb, self.before.depth), *rec.kept, TrackFrame(after.rgb, after.depth)]
-        result = track_proposal(st.proposal, sequence, camera, T_world_cam, self.plane, self.pp, self.poking.track,
-                                tool_radius=self.scene.robot.pusher.radius_m + 0.02)
+        with one_openmp_thread():  # open3d's ICP sums over threads in whatever order they finish
+            result = track_proposal(st.proposal, sequence, camera, T_world_cam, self.plane, self.pp,
+                                    self.poking.track, tool_radius=self.scene.robot.pusher.radius_m + 0.02)
         entry = {**event, "status": "stopped" if stopped else "executed", "moved": result.moved,
                  "moving_pixels": result.moving_pixels, "translation_m": result.translation_m,
                  "rotation_deg": result.rotation_deg, "flow_inliers": result.flow_inliers,
