@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
-import math
 import types
 import typing
 from dataclasses import dataclass, field
@@ -305,7 +304,7 @@ class _Validator:
             for i, item in enumerate(value):
                 self.in_range(item, rng, f"{path}[{i}]", field_name)
             return
-        problem = _range_problem(rng, value)
+        problem = rng.problem(value)
         if problem:
             where = self.origins.get(path)
             at = f"at {where}" if where else f"(the default of {field_name})"
@@ -409,28 +408,6 @@ class _Validator:
             vt = args[1] if args else Any
             return {str(k): self._coerce(v, vt, f"{path}.{k}") for k, v in value.items()}
         raise _Mismatch(value)
-
-
-def _range_problem(rng: Range, value: Any) -> str | None:
-    """What is wrong with ``value`` (a number, a string, or lists of them) for ``rng``; None if nothing."""
-    leaves = list(_leaves(value))
-    if rng.problem(leaves) is None:
-        return None
-    bounds = dataclasses.replace(rng, finite=False).describe()  # "> 0", "in [0, 1]", "one of ..."
-    each = "every item " if isinstance(value, (list, tuple, dict)) else ""
-    if rng.choices is None and rng.finite and any(isinstance(v, float) and not math.isfinite(v) for v in leaves):
-        return f"{each}must be finite" + ("" if bounds == "any number" else f" and {bounds}")
-    return f"{each}must be {bounds}"
-
-
-def _leaves(value: Any) -> Iterable[Any]:
-    if isinstance(value, dict):
-        value = list(value.values())
-    if isinstance(value, (list, tuple)):
-        for item in value:
-            yield from _leaves(item)
-    else:
-        yield value
 
 
 class _Mismatch(Exception):

@@ -19,7 +19,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 _MISSING = dataclasses.MISSING
 
@@ -36,41 +36,41 @@ class Range:
     finite: bool = True
 
     def describe(self) -> str:
-        """The range in words, e.g. ``> 0``, ``in [0, 1]``, ``one of 'grid', 'frequency'``."""
+        """The bounds in words, e.g. ``> 0``, ``in [0, 1]``, ``one of 'grid', 'frequency'``."""
         if self.choices is not None:
             return "one of " + ", ".join(repr(c) for c in self.choices)
         if self.ge is not None and self.le is not None:
             return f"in [{_num(self.ge)}, {_num(self.le)}]"
-        parts = []
-        for op, bound in ((">", self.gt), (">=", self.ge), ("<", self.lt), ("<=", self.le)):
-            if bound is not None:
-                parts.append(f"{op} {_num(bound)}")
-        if not parts:
-            return "finite" if self.finite else "any number"
-        return " and ".join(parts) + (" (finite)" if self.finite else "")
+        parts = [f"{op} {_num(bound)}" for op, bound in
+                 ((">", self.gt), (">=", self.ge), ("<", self.lt), ("<=", self.le)) if bound is not None]
+        return " and ".join(parts) or "any number"
 
     def problem(self, value: Any) -> str | None:
-        """None if ``value`` is in range, else what is wrong with it."""
-        items = value if isinstance(value, (list, tuple)) else [value]
-        for item in items:
-            if item is None:
-                continue
-            if self.choices is not None:
-                if item not in self.choices:
-                    return f"must be {self.describe()}"
-                continue
-            if isinstance(item, bool) or not isinstance(item, (int, float)):
-                continue
-            if isinstance(item, float) and self.finite and not math.isfinite(item):
-                return f"must be finite ({self.describe()})"
-            if (
-                (self.gt is not None and not item > self.gt)
-                or (self.ge is not None and not item >= self.ge)
-                or (self.lt is not None and not item < self.lt)
-                or (self.le is not None and not item <= self.le)
-            ):
-                return f"must be {self.describe()}"
+        """None if ``value`` (a number, a string, or lists / dicts of them, checked item by item)
+        is in range, else what is wrong with it, e.g. ``must be > 0``, ``every item must be finite``."""
+        leaves = list(_leaves(value))
+        each = "every item " if isinstance(value, (list, tuple, dict)) else ""
+        bounds = self.describe()
+        if self.choices is not None:
+            return None if all(v is None or v in self.choices for v in leaves) else f"{each}must be {bounds}"
+        numbers = [v for v in leaves if isinstance(v, (int, float)) and not isinstance(v, bool)]
+        if self.finite and any(isinstance(v, float) and not math.isfinite(v) for v in numbers):
+            return f"{each}must be finite" + ("" if bounds == "any number" else f" and {bounds}")
+        if any((self.gt is not None and not v > self.gt) or (self.ge is not None and not v >= self.ge)
+               or (self.lt is not None and not v < self.lt) or (self.le is not None and not v <= self.le)
+               for v in numbers):
+            return f"{each}must be {bounds}"
         return None
+
+
+def _leaves(value: Any) -> Iterator[Any]:
+    if isinstance(value, dict):
+        value = list(value.values())
+    if isinstance(value, (list, tuple)):
+        for item in value:
+            yield from _leaves(item)
+    else:
+        yield value
 
 
 ANY_FINITE = Range()
