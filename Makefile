@@ -6,7 +6,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 POKE   := $(BIN)/poke
 
-.PHONY: setup test test-fast reconstruct status bench bench-discovery bench-recon bench-seeds bench-determinism ablation clean-venv
+.PHONY: setup test test-fast reconstruct memorize bench-memorize status bench bench-discovery bench-recon bench-seeds bench-determinism ablation clean-venv
 
 setup: $(STAMP)
 
@@ -24,6 +24,15 @@ test-fast: setup
 # The main job on the embedded default config: the whole DAG up to `evaluate`, then its table.
 reconstruct: setup
 	$(POKE) run evaluate $(ARGS) && cat "$$($(POKE) show evaluate --path)"/tables/reconstruction.md
+
+# The paper's second half on the default: test scenes, the synthetic set rendered from the
+# meshes, PVNet, poses in the test images, then the memorization table.
+memorize: setup
+	$(POKE) run evaluate_memorization $(ARGS) && cat "$$($(POKE) show evaluate_memorization --path)"/tables/memorization.md
+
+# Times each memorization stage (forced reruns of synthesize, train_pvnet, estimate_pose).
+bench-memorize: setup
+	$(BIN)/python bench/memorization.py $(ARGS)
 
 status: setup
 	$(POKE) status $(ARGS)

@@ -36,3 +36,16 @@ reconstruct:
 mesh:
   voxel_m: 0.002
   colour_views: 8
+test_scenes:
+  scenes: 2
+  views: 2
+  region_min: [0.46, -0.08]
+  region_max: [0.6, 0.08]
+synthesize:
+  images_per_object: 24
+  image_size: 64
+  background_frames: 4
+  preview_images: 4
+train_pvnet:
+  iterations: 20
+  batch_size: 4

@@ -1,0 +1,11 @@
+# The paper-sized memorization: 10,000 synthetic images per object (the paper), PVNet at
+# ResNet-18's full width on larger crops, trained much longer (a GPU's job; it runs unchanged
+# on CUDA). Layer it on the default: poke run evaluate_memorization -c configs/variants/memorization_paper.yaml
+synthesize:
+  images_per_object: 10000
+  image_size: 256
+train_pvnet:
+  width: 1.0
+  iterations: 40000
+  batch_size: 32
+  lr_decay_every: 10000
