@@ -6,7 +6,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 POKE   := $(BIN)/poke
 
-.PHONY: setup test test-fast reconstruct memorize bench-memorize status bench bench-discovery bench-recon bench-seeds bench-determinism ablation clean-venv
+.PHONY: setup test test-fast reconstruct memorize bench-memorize ablation-memorize status bench bench-discovery bench-recon bench-seeds bench-determinism ablation clean-venv
 
 setup: $(STAMP)
 
@@ -33,6 +33,10 @@ memorize: setup
 # Times each memorization stage (forced reruns of synthesize, train_pvnet, estimate_pose).
 bench-memorize: setup
 	$(BIN)/python bench/memorization.py $(ARGS)
+
+# PVNet trained on the synthetic set only, the recorded frames only, and both: the table.
+ablation-memorize: setup
+	@$(BIN)/python bench/memorization_ablation.py $(ARGS)
 
 status: setup
 	$(POKE) status $(ARGS)

@@ -18,8 +18,8 @@ from stages.evaluation.memorization_scores import MemorizationEvalParams
 def run(ctx) -> None:
     import json
 
-    from stages.evaluation.memorization_scores import (map_objects, memorization_table, score_estimates,
-                                                       write_mapped_results)
+    from stages.evaluation.memorization_scores import (draw_test_images, map_objects, memorization_table,
+                                                       score_estimates, write_mapped_results)
 
     p: MemorizationEvalParams = ctx.params.evaluate_memorization
     i = ctx.inputs
@@ -28,6 +28,7 @@ def run(ctx) -> None:
     shares, mapped = score_estimates(i["poses"] / "poses.json", i["test_gt"], mapping, p)
     out = ctx.outputs["tables"]
     write_mapped_results(mapped, out / "bop")
+    draw_test_images(i["test_recording"], i["test_gt"], mapped, p.pictures, out / "pictures")
     oracle = json.loads((i["oracle"] / "metrics.json").read_text())["objects"]
     text = memorization_table(shares, oracle)
     (out / "memorization.md").write_text(text)
@@ -42,6 +43,7 @@ STAGE = Stage(
     name="evaluate_memorization",
     run=run,
     inputs={"poses": "estimate_pose.poses", "synthetic": "synthesize.synthetic", "test_gt": "test_scenes.gt",
+            "test_recording": "test_scenes.recording",
             "gt": "poke.gt", "masks": "masks.masks", "frames": "frames.frames", "recon_poses": "reconstruct.poses",
             "oracle": "evaluate_oracle.oracle"},
     params={"evaluate_memorization": MemorizationEvalParams},

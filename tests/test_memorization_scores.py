@@ -55,7 +55,7 @@ def test_an_estimate_in_the_reconstructions_frame_is_carried_into_the_true_one(t
     _ground_truth(tmp_path, T_cam_true)
     row, mapped = _score(tmp_path, T_cam_true @ np.linalg.inv(T_recon_true), T_recon_true)
     assert row == {"add_rgb": 1.0, "add_icp": 1.0, "cm5deg_rgb": 1.0, "cm5deg_icp": 1.0, "proj5px_rgb": 1.0,
-                   "proj5px_icp": 1.0, "found": 1.0, "targets": 1}
+                   "proj5px_icp": 1.0, "found": 1.0, "targets": 1, "false_alarms": 0, "absent_images": 0}
     assert np.allclose(mapped[0]["T"], T_cam_true, atol=1e-9) and mapped[0]["obj_id"] == 3
     # without the mapping the same estimate is wrong
     row, _ = _score(tmp_path, T_cam_true @ np.linalg.inv(T_recon_true), np.eye(4))
@@ -85,3 +85,18 @@ def test_a_target_without_an_estimate_counts_as_missed(tmp_path):
     mapping = {1: ObjectMapping(1, "box", 3, np.eye(4), symmetric=False)}
     shares, mapped = score_estimates(tmp_path / "poses.json", tmp_path, mapping, MemorizationEvalParams())
     assert shares["box"]["found"] == 0.0 and shares["box"]["add_icp"] == 0.0 and mapped == []
+
+
+def test_an_estimate_of_an_object_that_is_not_in_the_image_is_a_false_alarm(tmp_path):
+    from stages.evaluation.memorization_scores import MemorizationEvalParams, ObjectMapping, score_estimates
+
+    T = _T([0.3, -0.5, 1.1], [0.05, -0.02, 0.7])
+    _ground_truth(tmp_path, T)
+    estimate = {"score": 0.5, "seconds": 0.1, "T_cam_object_rgb": T.tolist(), "T_cam_object_icp": T.tolist()}
+    (tmp_path / "poses.json").write_text(json.dumps({"images": [{"frame": 0, "scene_id": 0, "im_id": 0, "objects": [
+        {"obj_id": 1, **estimate}, {"obj_id": 2, **estimate}]}]}))
+    mapping = {1: ObjectMapping(1, "box", 3, np.eye(4), symmetric=False),
+               2: ObjectMapping(2, "duck", 5, np.eye(4), symmetric=False)}  # the duck is not in the image
+    shares, _ = score_estimates(tmp_path / "poses.json", tmp_path, mapping, MemorizationEvalParams())
+    assert shares["box"]["false_alarms"] == 0 and shares["box"]["add_icp"] == 1.0
+    assert "duck" not in shares  # no target of it anywhere

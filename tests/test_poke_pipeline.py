@@ -1,5 +1,6 @@
 """The discovery chain end to end on the tiny scene: scene -> capture -> proposals -> poke,
-read back with an independent ROS 2 reader; determinism; clear errors on bad scenes."""
+read back with an independent ROS 2 reader; determinism; clear errors on bad scenes; then the
+rest of the DAG on the same store (evaluate, and memorization up to evaluate_memorization)."""
 
 from __future__ import annotations
 
@@ -136,7 +137,7 @@ def test_ground_truth_is_read_by_evaluation_stages_only():
     dag = Project.find(REPO).dag()
     for stage in dag.stages.values():
         for local, ref in stage.input_refs.items():
-            reads_gt = ref.stage == "poke" and ref.output in (None, "gt")
+            reads_gt = ref.stage in ("poke", "test_scenes") and ref.output in (None, "gt")
             if reads_gt:
                 assert stage.name.startswith("evaluate"), \
                     f"stage '{stage.name}' input '{local}' reads poke's ground truth"
@@ -265,3 +266,39 @@ def test_tiny_reconstruction_learns_and_its_mesh_lies_on_the_box(tiny_store):
     # the tiny scene's box stays in view: every kept frame counts, and the in-view figures are the figures
     assert box["in_view_frames"] == _show(tiny_store, "frames")["metrics"]["kept"]
     assert box["trans_mean_cm_in_view"] == box["trans_mean_cm"] and "Table I, in view" in table
+
+
+@pytest.mark.slow
+def test_tiny_memorization_chain_writes_bop_sets_weights_and_scores(tiny_store):
+    from stages.memorization.bop import read_results_csv, read_scene_camera, read_scene_gt
+
+    _poke(tiny_store, "run", "evaluate_memorization", *TINY)
+    syn = Path(_show(tiny_store, "synthesize")["path"])
+    synthetic = next(p for p in syn.rglob("objects.json") if p.parent.name == "synthetic").parent
+    scene = next((synthetic / "train_synt").iterdir())
+    cams, gts = read_scene_camera(scene / "scene_camera.json"), read_scene_gt(scene / "scene_gt.json")
+    assert len(gts) == 24 and set(cams) == set(gts)
+    assert all(np.allclose(g[0]["cam_R_m2c"] @ g[0]["cam_R_m2c"].T, np.eye(3), atol=1e-6) for g in gts.values())
+
+    train = _show(tiny_store, "train_pvnet")
+    assert train["metrics"]["samples"]["synthetic"] == 24
+    assert train["metrics"]["loss_last"] < train["metrics"]["loss_first"]
+    weights = Path(train["path"])
+    assert next(weights.rglob("pvnet.safetensors")).stat().st_size > 10_000
+    assert next(weights.rglob("losses.png")).stat().st_size > 1000
+
+    est = _show(tiny_store, "estimate_pose")
+    assert est["metrics"]["images"] == 4
+    est_dir = Path(est["path"])
+    for name in ("results_rgb.csv", "results_icp.csv"):
+        rows = read_results_csv(next(est_dir.rglob(name)))
+        assert all(np.allclose(r.R @ r.R.T, np.eye(3), atol=1e-6) for r in rows)
+    assert len(list(est_dir.rglob("previews/*.png"))) == 4
+
+    ev = _show(tiny_store, "evaluate_memorization")
+    box = ev["metrics"]["objects"]["box"]
+    assert box["targets"] >= 1
+    assert all(0.0 <= box[k] <= 1.0 for k in ("add_rgb", "add_icp", "cm5deg_icp", "proj5px_rgb", "found"))
+    assert set(ev["metrics"]["oracle"]["objects"]) == {"box"}
+    table = (Path(ev["path"]) / "tables" / "memorization.md").read_text()
+    assert table.startswith("| object |") and "| box | oracle |" in table

@@ -6,6 +6,7 @@ synthesize:
   image_size: 256
 train_pvnet:
   width: 1.0
+  decoder_width: 128
   iterations: 40000
   batch_size: 32
   lr_decay_every: 10000

@@ -32,7 +32,7 @@ class MemorizationEvalParams:
     deg: float = positive(5.0)
     proj_px: float = positive(5.0)  # 2D projection threshold (paper: 5 px)
     min_match_overlap: float = share(0.3)  # as evaluate's: share of a discovered object's mask on its match
-    pictures: int = non_negative(8)  # test images drawn with estimated and true boxes
+    pictures: int = non_negative(12)  # test images drawn with estimated and true boxes (the first ones)
 
 
 @dataclass
@@ -114,7 +114,8 @@ def _true_models(test_gt: Path, points: int = 3000) -> dict[int, tuple[np.ndarra
 def score_estimates(poses_json: Path, test_gt: Path, mapping: dict[int, ObjectMapping],
                     p: MemorizationEvalParams) -> tuple[dict, list[dict]]:
     """(per true object name: shares {add_rgb, add_icp, cm5deg_rgb, cm5deg_icp, proj5px_rgb,
-    proj5px_icp, found} in [0, 1] and ``targets``; the mapped estimates, one dict per image
+    proj5px_icp, found} in [0, 1], ``targets``, and ``false_alarms``: estimates in the
+    ``absent_images``, the test images the object is not in; the mapped estimates, one dict per image
     and estimate with the test scenes' obj_id and T_cam_object in the true model's frame)."""
     from stages.memorization.bop import read_scene_camera, read_scene_gt, read_scene_gt_info
 
@@ -123,6 +124,7 @@ def score_estimates(poses_json: Path, test_gt: Path, mapping: dict[int, ObjectMa
     models = _true_models(test_gt)
     by_test_id = {m.obj_id: m for m in mapping.values()}
     tallies: dict[str, dict[str, list[bool]]] = {}
+    alarms = {m.name: [0, 0] for m in mapping.values()}
     mapped = []
     for scene in sorted(d for d in (Path(test_gt) / "test").iterdir() if d.is_dir()):
         scene_id = int(scene.name)
@@ -131,6 +133,7 @@ def score_estimates(poses_json: Path, test_gt: Path, mapping: dict[int, ObjectMa
                                                       (read_scene_gt_info, "scene_gt_info.json")))
         for im_id, gt_list in sorted(gts.items()):
             ests = {e["obj_id"]: e for e in by_image.get((scene_id, im_id), [])}
+            _count_false_alarms(ests, {int(g["obj_id"]) for g in gt_list}, mapping, alarms)
             for gt, info in zip(gt_list, infos[im_id]):
                 m = by_test_id.get(int(gt["obj_id"]))
                 if m is None or info["visib_fract"] < p.min_visib_fract:
@@ -150,9 +153,18 @@ def score_estimates(poses_json: Path, test_gt: Path, mapping: dict[int, ObjectMa
                     if T_est is not None:
                         mapped.append({"scene_id": scene_id, "im_id": im_id, "obj_id": m.obj_id, "stage": stage,
                                        "score": est["score"], "T": T_est, "time": est["seconds"]})
-    shares = {name: {**{k: round(float(np.mean(v)), 4) for k, v in row.items()}, "targets": len(row["found"])}
+    shares = {name: {**{k: round(float(np.mean(v)), 4) for k, v in row.items()}, "targets": len(row["found"]),
+                     "false_alarms": alarms[name][0], "absent_images": alarms[name][1]}
               for name, row in sorted(tallies.items())}
     return shares, mapped
+
+
+def _count_false_alarms(ests: dict, present: set[int], mapping: dict[int, ObjectMapping], alarms: dict) -> None:
+    """Per object name, add [estimates in an image the object is not in, images it is not in]."""
+    for m in mapping.values():
+        if m.obj_id not in present:
+            alarms[m.name][1] += 1
+            alarms[m.name][0] += int(m.recon_obj_id in ests)
 
 
 def write_mapped_results(mapped: list[dict], folder: Path) -> None:
@@ -172,11 +184,50 @@ def memorization_table(shares: dict, oracle: dict | None = None) -> str:
     cols = [("ADD(-S) RGB", "add_rgb"), ("ADD(-S) ICP", "add_icp"), ("5cm5° RGB", "cm5deg_rgb"),
             ("5cm5° ICP", "cm5deg_icp"), ("2D proj RGB", "proj5px_rgb"), ("2D proj ICP", "proj5px_icp"),
             ("found", "found")]
-    lines = ["| object | method | " + " | ".join(c for c, _ in cols) + " | targets |",
-             "|---|---|" + "---|" * (len(cols) + 1)]
+    lines = ["| object | method | " + " | ".join(c for c, _ in cols) + " | targets | false alarms / absent |",
+             "|---|---|" + "---|" * (len(cols) + 2)]
     for name, row in shares.items():
         runs = [("ours", row)] + ([("oracle", oracle[name])] if oracle and name in oracle else [])
         for method, r in runs:
             lines.append(f"| {name} | {method} | " + " | ".join(f"{100 * r[k]:.1f}" for _, k in cols)
-                         + f" | {r['targets']} |")
+                         + f" | {r['targets']} | {r.get('false_alarms', 0)} / {r.get('absent_images', 0)} |")
     return "\n".join(lines) + "\n"
+
+
+def draw_test_images(recording: Path, test_gt: Path, mapped: list[dict], count: int, folder: Path) -> list[Path]:
+    """The first ``count`` test images with, per true object, its true 3D box (blue) and the
+    estimate's box after ICP (green) and before (yellow), in the true model's frame, like the
+    paper's Fig. 9: ``folder/<scene>_<im>.png``."""
+    import imageio.v3 as iio
+
+    from stages.memorization.bop import load_model_ply, read_scene_camera, read_scene_gt
+    from stages.memorization.keypoints import box_corners
+    from stages.memorization.recognition import bop_image_ids, draw_boxes
+    from stages.recording.reader import Recording
+
+    rec = Recording(recording)
+    ids = bop_image_ids(rec.poke_events(), len(rec))
+    corners: dict[int, np.ndarray] = {}
+    folder.mkdir(parents=True, exist_ok=True)
+    written = []
+    for frame in rec.frames(range(min(count, len(rec)))):
+        scene_id, im_id = ids[frame.index]
+        scene = Path(test_gt) / "test" / f"{scene_id:06d}"
+        K = read_scene_camera(scene / "scene_camera.json")[im_id]["cam_K"]
+        boxes = []
+        for gt in read_scene_gt(scene / "scene_gt.json")[im_id]:
+            obj_id = int(gt["obj_id"])
+            if obj_id not in corners:
+                mesh = load_model_ply(Path(test_gt) / "models" / f"obj_{obj_id:06d}.ply")
+                corners[obj_id] = box_corners(np.asarray(mesh.vertices) / 1000.0)
+            T = np.eye(4)
+            T[:3, :3], T[:3, 3] = gt["cam_R_m2c"], np.asarray(gt["cam_t_m2c"]) / 1000.0
+            boxes.append((corners[obj_id], T, (60, 120, 255)))
+        for r in mapped:
+            if (r["scene_id"], r["im_id"]) == (scene_id, im_id) and r["obj_id"] in corners:
+                colour = (0, 255, 0) if r["stage"] == "icp" else (255, 220, 0)
+                boxes.append((corners[r["obj_id"]], r["T"], colour))
+        path = folder / f"{scene_id:06d}_{im_id:06d}.png"
+        iio.imwrite(path, draw_boxes(frame.rgb, K, boxes, ["blue: true", "yellow: PVNet + PnP", "green: + ICP"]))
+        written.append(path)
+    return written

@@ -80,16 +80,17 @@ class PVNet(nn.Module):
     MEAN = (0.485, 0.456, 0.406)
     STD = (0.229, 0.224, 0.225)
 
-    def __init__(self, objects: int, keypoints: int, width: float = 1.0):
+    def __init__(self, objects: int, keypoints: int, width: float = 1.0, decoder: int = 64):
+        """``decoder``: the decoder's channels at strides 4 and 2 (twice that at stride 8; PVNet:
+        128 and 64): the head reads its 2 x P vector channels per object from these."""
         super().__init__()
         self.objects, self.keypoints = objects, keypoints
         self.encoder = ResNet18Stride8(width)
         c = self.encoder.channels
-        d = max(8, int(round(64 * width)))  # decoder width (PVNet: 64 at strides 8..2, 32 at full)
-        self.head8 = nn.Sequential(nn.Conv2d(c[4], 2 * d * 2, 3, 1, 1, bias=False), nn.BatchNorm2d(4 * d),
-                                   nn.ReLU(True))
-        self.up4 = _conv_bn_relu(4 * d + c[1], 2 * d)
-        self.up2 = _conv_bn_relu(2 * d + c[0], d)
+        d = int(decoder)
+        self.head8 = nn.Sequential(nn.Conv2d(c[4], 2 * d, 3, 1, 1, bias=False), nn.BatchNorm2d(2 * d), nn.ReLU(True))
+        self.up4 = _conv_bn_relu(2 * d + c[1], d)
+        self.up2 = _conv_bn_relu(d + c[0], d)
         self.head = nn.Conv2d(d, 1 + objects + objects * keypoints * 2, 1)
         self.register_buffer("mean", torch.tensor(self.MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(self.STD).view(1, 3, 1, 1), persistent=False)

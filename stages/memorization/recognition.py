@@ -154,6 +154,11 @@ def estimate_recording(weights_dir: Path, models_dir: Path, recording: Path, p: 
     (out_dir / "poses.json").write_text(json.dumps({
         "frame": "T_cam_object: object (the models/ of the synthetic set, metres) -> camera (OpenCV)",
         "images": images}, indent=1))
+    seen = {f["obj_id"] for im in images for f in im["objects"]}
+    for o in objects.values():
+        if o.obj_id not in seen:
+            log.warning("object obj_id %d was found in none of the %d images (too small or hidden in every "
+                        "view, or not in them)", o.obj_id, len(images))
     icp_used = [f["icp"]["used"] for im in images for f in im["objects"]]
     log.info("%d images, %d estimates, ICP used in %d", len(images), len(icp_used), sum(icp_used))
     return {"images": len(images), "estimates": len(icp_used), "icp_used": int(sum(icp_used)),

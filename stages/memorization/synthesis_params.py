@@ -16,7 +16,7 @@ class SynthesizeParams:
 
     seed: int = non_negative(0)  # seeds every draw; the set is the same for the same params
     images_per_object: int = positive(1000)  # images of each object
-    image_size: int = positive(128)  # side (px) of the square object-centred crops
+    image_size: int = positive(96)  # side (px) of the square object-centred crops
     # meshes with more faces are decimated (quadric, colours kept) for rendering; the BOP models
     # keep them all. A crop of image_size px shows no finer detail; rendering time grows with faces
     render_faces: int = positive(20000)

@@ -23,12 +23,15 @@ class PVNetParams:
     PVNet is ``width: 1.0`` with many more iterations (``configs/variants/memorization_paper.yaml``)."""
 
     width: float = positive(0.25)  # channel multiplier of ResNet-18 (1.0 = 64..512 channels)
+    # decoder channels at strides 4 and 2 (PVNet: 128, 64): with K objects the head reads
+    # 2 x 9 x K vector channels from them, so they do not shrink with ``width``
+    decoder_width: int = positive(48)
     keypoints: int = positive(8)  # farthest-point keypoints per object, plus the centre (PVNet: 8)
-    iterations: int = positive(1500)
+    iterations: int = positive(2000)
     batch_size: int = positive(16)
     learning_rate: float = positive(1e-3)  # Adam (PVNet: 1e-3)
     lr_decay: float = param(0.5, gt=0, le=1)  # the rate is multiplied by this ...
-    lr_decay_every: int = positive(500)  # ... every this many iterations
+    lr_decay_every: int = positive(800)  # ... every this many iterations
     vote_weight: float = non_negative(1.0)  # weight of the vector loss beside the cross-entropy
     # which images train it: the synthetic set, the recorded frames (reconstruct's poses and
     # rendered masks), or both (the paper)
@@ -108,7 +111,7 @@ def train_pvnet(data: TrainingSet, p: PVNetParams, device, progress: Callable[..
         raise ValueError(f"train_pvnet.sources={p.sources!r}: no training sample (synthetic "
                          f"{len(data.synthetic)}, recorded {len(data.recorded)})")
     rng = np.random.default_rng(p.seed)
-    model = PVNet(len(data.classes), p.keypoints + 1, p.width).to(device)
+    model = PVNet(len(data.classes), p.keypoints + 1, p.width, p.decoder_width).to(device)
     if p.encoder_weights:
         log.info("encoder: %d tensors from %s", len(load_encoder_weights(model, Path(p.encoder_weights))),
                  p.encoder_weights)
@@ -143,7 +146,8 @@ def save_model(model, data: TrainingSet, p: PVNetParams, image_size: int, folder
     save_file({k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()},
               str(folder / "pvnet.safetensors"))
     info = {"classes": data.classes, "keypoints_m": {str(k): v.tolist() for k, v in data.keypoints_m.items()},
-            "width": p.width, "image_size": image_size, "output_stride": model.OUTPUT_STRIDE,
+            "width": p.width, "decoder_width": p.decoder_width, "image_size": image_size,
+            "output_stride": model.OUTPUT_STRIDE,
             "class_note": "segmentation class c (1..K) is obj_id classes[c - 1]; 0 = no object"}
     (folder / "model.json").write_text(json.dumps(info, indent=2))
 
@@ -157,7 +161,7 @@ def load_model(folder: Path, device="cpu") -> tuple[Any, dict]:
     folder = Path(folder)
     info = json.loads((folder / "model.json").read_text())
     keypoints = len(next(iter(info["keypoints_m"].values())))
-    model = PVNet(len(info["classes"]), keypoints, info["width"])
+    model = PVNet(len(info["classes"]), keypoints, info["width"], info["decoder_width"])
     model.load_state_dict(load_file(str(folder / "pvnet.safetensors")))
     return model.to(device).eval(), info
 

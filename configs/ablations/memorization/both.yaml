@@ -1,0 +1,3 @@
+# Memorization ablation: both sources (the paper, and the default).
+train_pvnet:
+  sources: both
