@@ -2,7 +2,7 @@
 and estimate_pose in turn (after bringing everything upstream up to date), each as its own
 process: wall seconds, peak resident memory, and the per-image time estimate_pose reports.
 
-    .venv/bin/python bench/memorization.py [-c CONFIG] [-s KEY=VALUE ...] [--json OUT]
+    .venv/bin/python bench/memorization.py [-c CONFIG] [-s KEY=VALUE ...] [--store DIR] [--json OUT]
 
 The figures go to bench/out/memorization.json (and the table to stdout).
 """
@@ -40,14 +40,16 @@ def main() -> None:
     ap.add_argument("-c", "--config", action="append", default=[])
     ap.add_argument("-s", "--set", action="append", default=[])
     ap.add_argument("--json", type=Path, default=REPO / "bench" / "out" / "memorization.json")
+    ap.add_argument("--store", type=Path, default=REPO / "artifacts")
     a = ap.parse_args()
     extra = [x for c in a.config for x in ("-c", c)] + [x for s in a.set for x in ("-s", s)]
+    extra += ["--store", str(a.store)]
     poke("run", "estimate_pose", *extra)
     rows = {}
     for stage in STAGES:
         wall, rss, out = timed_run(["run", stage, "--only", "--force", *extra])
         version = run_versions(out)[stage]
-        metrics = json.loads(poke("show", f"{stage}@{version}", "--json"))["metrics"]
+        metrics = json.loads(poke("show", f"{stage}@{version}", "--json", "--store", str(a.store)))["metrics"]
         rows[stage] = {"version": version, "wall_s": round(wall, 1), "peak_rss_gb": round(rss, 2)}
         if stage == "estimate_pose":
             rows[stage]["seconds_per_image"] = metrics.get("seconds_per_image")

@@ -1,7 +1,7 @@
 """The memorization ablation from artifact versions: PVNet trained on the synthetic set only,
 on the recorded frames only, and on both (`make ablation-memorize`).
 
-    .venv/bin/python bench/memorization_ablation.py [ARGS for poke run ...]
+    .venv/bin/python bench/memorization_ablation.py [--store artifacts] [ARGS for poke run ...]
 
 For each variant in configs/ablations/memorization/ it runs `poke run estimate_pose -c
 <variant>` (only `train_pvnet` and `estimate_pose` run per variant), tags both versions with
@@ -39,15 +39,20 @@ def scores(store: Path, versions: dict[str, str]) -> dict:
 
 
 def main() -> None:
+    import argparse
+
     sys.path.insert(0, str(REPO))
-    extra = sys.argv[1:]
-    store = REPO / "artifacts"
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--store", type=Path, default=REPO / "artifacts")
+    opts, extra = ap.parse_known_args()
+    store = opts.store
+    extra = [*extra, "--store", str(store)]
     rows = {}
     for variant in VARIANTS:
         config = f"configs/ablations/memorization/{variant}.yaml"
         versions = run_versions(poke("run", "estimate_pose", "-c", config, *extra))
         for stage in ("train_pvnet", "estimate_pose"):
-            poke("tag", f"{stage}@{versions[stage]}", variant)
+            poke("tag", f"{stage}@{versions[stage]}", variant, "--store", str(store))
         rows[variant] = scores(store, versions)
     lines = ["| object | variant | " + " | ".join(h for _, h in COLUMNS) + " |", "|---|---|" + "---|" * len(COLUMNS)]
     for name in sorted(rows["both"]):
