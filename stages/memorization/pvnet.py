@@ -72,8 +72,8 @@ class PVNet(nn.Module):
     logits and ``vertex`` (B, K * 2 * P, H/2, W/2) unit-vector fields (object k, keypoint p:
     channels ``(k * P + p) * 2 + (0, 1)`` = x, y), for K objects and P keypoints, at output
     stride 2: cell (i, j) is centred on input pixel coordinates (2j + 1, 2i + 1). PVNet's decoder
-    goes on to full resolution; stopping at stride 2 saves a quarter of the CPU time, and the
-    voting has enough pixels there (an object 60 px wide still covers about 700 cells)."""
+    goes on to full resolution; stopping at stride 2 saves its costliest layers (the ones at the
+    most pixels), and an object still covers hundreds of cells to vote with."""
 
     OUTPUT_STRIDE = 2
 
