@@ -101,6 +101,57 @@ def test_pnp_and_icp_recover_a_known_pose_from_a_rendered_view(rendered_box):
     assert np.rad2deg(rotation_angle(T_icp[:3, :3].T @ T[:3, :3])) < 1.0
 
 
+def test_icp_reaches_a_pose_whose_distance_pnp_got_wrong_after_aligning_to_the_depth(rendered_box):
+    """RGB-only PnP of a small object errs mostly in distance: 12 % too far here (about 8 cm),
+    beyond ICP's 2 cm correspondences; sliding the pose along its ray to the depth first
+    brings ICP home, and without it ICP does not get there."""
+    import trimesh
+
+    from stages.geometry.camera import PinholeCamera
+    from stages.geometry.transforms import rotation_angle
+    from stages.memorization.pose_estimation import EstimateParams, align_to_depth, refine_by_icp
+
+    mesh, K, T, out = rendered_box
+    depth = np.where(out.depth > 0, out.depth, np.nan)
+    surface = np.asarray(trimesh.sample.sample_surface_even(mesh, 3000, seed=0)[0])
+    T_far = T.copy()
+    T_far[:3, 3] *= 1.12
+    assert np.linalg.norm(T_far[:3, 3] - T[:3, 3]) > 0.05
+    pts, _ = PinholeCamera(K, depth.shape[1], depth.shape[0]).backproject(depth, out.depth > 0)
+    assert np.linalg.norm(align_to_depth(T_far, pts, surface, K)[:3, 3] - T[:3, 3]) < 0.01
+    T_icp, report = refine_by_icp(T_far, surface, depth, out.depth > 0, K, EstimateParams())
+    assert report["used"] and report["depth_shift_m"] > 0.05, report
+    assert np.linalg.norm(T_icp[:3, 3] - T[:3, 3]) < 0.002
+    assert np.rad2deg(rotation_angle(T_icp[:3, :3].T @ T[:3, :3])) < 1.0
+    T_plain, plain = refine_by_icp(T_far, surface, depth, out.depth > 0, K, EstimateParams(icp_align_depth="none"))
+    assert not plain["used"] or np.linalg.norm(T_plain[:3, 3] - T[:3, 3]) > 0.01
+
+
+def test_turned_starts_skip_a_boxs_symmetries_and_turn_an_asymmetric_shape_half_round():
+    import trimesh
+
+    from stages.geometry.transforms import rotation_angle
+    from stages.memorization.pose_estimation import turned_starts
+
+    box = trimesh.creation.box(extents=(0.12, 0.08, 0.05))
+    pts = np.asarray(trimesh.sample.sample_surface_even(box, 3000, seed=0)[0])
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = _rotation(0.3, -0.2, 0.5), (0.05, -0.02, 0.6)
+    assert turned_starts(T, pts, symmetry_mm=3.0) == []  # each half turn maps a box onto itself
+    # a box with a block on one end: no half turn about its principal axes is a symmetry
+    ell = trimesh.util.concatenate([box, trimesh.creation.box(extents=(0.04, 0.08, 0.05),
+                                                              transform=trimesh.transformations.translation_matrix(
+                                                                  (0.04, 0.0, 0.05)))])
+    pts = np.asarray(trimesh.sample.sample_surface_even(ell, 3000, seed=0)[0])
+    starts = turned_starts(T, pts, symmetry_mm=3.0)
+    assert len(starts) == 3
+    centre = pts.mean(0)
+    for S in starts:
+        assert np.rad2deg(rotation_angle(T[:3, :3].T @ S[:3, :3])) == pytest.approx(180.0, abs=1e-3)
+        # the turn is about the model's centroid: it stays where it was in the camera
+        assert np.allclose(S[:3, :3] @ centre + S[:3, 3], T[:3, :3] @ centre + T[:3, 3], atol=1e-9)
+
+
 def test_icp_is_skipped_and_says_why_without_depth_points(rendered_box):
     import trimesh
 
