@@ -352,3 +352,17 @@ def test_sample_surface_skips_the_faces_of_a_crack_between_parts():
     u_points, u_normals = sample_surface(trimesh.util.concatenate([base, arm_a, arm_b]), 20_000, seed=4)
     inner_floor = np.isclose(u_points[:, 1], 0.01) & (np.abs(u_points[:, 0]) < 0.03)
     assert inner_floor.mean() > 0.03
+
+
+def test_whole_mesh_figures_count_a_decompositions_inner_faces():
+    """The plain definition samples every face: against a convex decomposition the union
+    scores worse there (its inner faces have no counterpart), on the visible surface not."""
+    parts, union = two_overlapping_boxes()
+    visible = mesh_metrics(union, parts, seed=2)
+    whole = mesh_metrics(union, parts, seed=2, whole=True)
+    assert whole["chamfer"] > 2 * visible["chamfer"] and whole["fscore"] <= visible["fscore"]
+    assert whole["normal_consistency"] < visible["normal_consistency"]
+    # a single closed mesh: the two definitions sample the same surface
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.05)
+    same = mesh_metrics(sphere, sphere, seed=3)
+    assert mesh_metrics(sphere, sphere, seed=3, whole=True) == pytest.approx(same)

@@ -178,20 +178,32 @@ def normal_consistency(points_a: np.ndarray, normals_a: np.ndarray,
     return float((cos_a.mean() + cos_b.mean()) / 2.0)
 
 
-def mesh_metrics(mesh_est: trimesh.Trimesh, mesh_gt: trimesh.Trimesh, seed: int = 0) -> dict[str, float]:
+def sample_whole_surface(mesh: trimesh.Trimesh, count: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Points drawn uniformly by area on every face of `mesh` as it is, inner faces of a
+    multi-part model included (the plain definition), with their faces' normals."""
+    if len(mesh.faces) == 0 or mesh.area <= 0:
+        raise ValueError(f"cannot sample the surface of a mesh with {len(mesh.faces)} faces and area {mesh.area}")
+    points, face_index = trimesh.sample.sample_surface(mesh, count, seed=seed)
+    return np.asarray(points, dtype=np.float64), np.asarray(mesh.face_normals[face_index], dtype=np.float64)
+
+
+def mesh_metrics(mesh_est: trimesh.Trimesh, mesh_gt: trimesh.Trimesh, seed: int = 0,
+                 whole: bool = False) -> dict[str, float]:
     """Chamfer distance, F-score (with its precision and recall) and normal consistency of an
     estimated mesh against the ground truth, both in metres in a common frame.
 
     Chamfer and normal consistency use 30k surface samples per mesh; the F-score uses 100k
     samples per mesh voxel-downsampled at 2 mm, threshold 1 cm. The two meshes get independent
     sample streams derived from `seed`, so a mesh compared with a shifted copy of itself does
-    not see the same sample pattern twice.
+    not see the same sample pattern twice. The samples lie on the outer, visible surface
+    (`sample_surface`); with `whole`, on every face of both meshes (`sample_whole_surface`).
     """
     seeds = [int(s.generate_state(1)[0]) for s in np.random.SeedSequence(seed).spawn(4)]
-    points_est, normals_est = sample_surface(mesh_est, CHAMFER_SAMPLES, seeds[0])
-    points_gt, normals_gt = sample_surface(mesh_gt, CHAMFER_SAMPLES, seeds[1])
-    dense_est, _ = sample_surface(mesh_est, FSCORE_SAMPLES, seeds[2])
-    dense_gt, _ = sample_surface(mesh_gt, FSCORE_SAMPLES, seeds[3])
+    sample = sample_whole_surface if whole else sample_surface
+    points_est, normals_est = sample(mesh_est, CHAMFER_SAMPLES, seeds[0])
+    points_gt, normals_gt = sample(mesh_gt, CHAMFER_SAMPLES, seeds[1])
+    dense_est, _ = sample(mesh_est, FSCORE_SAMPLES, seeds[2])
+    dense_gt, _ = sample(mesh_gt, FSCORE_SAMPLES, seeds[3])
     f, precision, recall = fscore(voxel_downsample(dense_est, FSCORE_VOXEL_M),
                                   voxel_downsample(dense_gt, FSCORE_VOXEL_M), FSCORE_THRESHOLD_M)
     return {

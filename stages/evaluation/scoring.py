@@ -56,14 +56,18 @@ def match_objects(ours: dict, seg: dict, label_of_name: dict, object_ids, min_ov
 
 
 def discovery_counts(proposals: dict, tracked) -> dict:
-    """Movable proposals found (they have a track in ``tracked``) and immovable ones pruned
-    (they have none), from the ground truth's ``proposals`` {id: {"movable": bool}}."""
+    """Movable proposals found (they have a track in ``tracked``), immovable ones pruned (poked,
+    and no track), and proposals never poked (neither found nor pruned), from the ground
+    truth's ``proposals`` {id: {"movable": bool, "pokes_executed": int}}; a proposal without
+    ``pokes_executed`` counts as poked."""
+    poked = {pid for pid, v in proposals.items() if v.get("pokes_executed", 1) > 0}
     movable = [pid for pid, v in proposals.items() if v["movable"]]
     immovable = [pid for pid, v in proposals.items() if not v["movable"]]
     return {"movable_found": sum(1 for pid in movable if int(pid) in tracked),
             "movable": len(movable),
-            "immovable_pruned": sum(1 for pid in immovable if int(pid) not in tracked),
-            "immovable": len(immovable)}
+            "immovable_pruned": sum(1 for pid in immovable if int(pid) not in tracked and pid in poked),
+            "immovable": len(immovable),
+            "not_poked": sum(1 for pid in proposals if pid not in poked)}
 
 
 def read_labels(folder: Path, frames) -> dict:
@@ -104,19 +108,23 @@ class GroundTruth:
 def mesh_scores(mesh_path: Path, track, truth: GroundTruth, name: str, t0: int, seed: int) -> dict:
     """Chamfer distance, F-score and normal consistency (``mesh_metrics``, rounded to 4 places)
     of the mesh ``mesh_path`` (object frame) placed at ``track[t0]`` against the true model of
-    ``name`` at its true pose then; None each when there is no mesh."""
+    ``name`` at its true pose then, on the visible surfaces and (``*_whole``) on every face;
+    None each when there is no mesh."""
     import numpy as np
     import trimesh
 
     from stages.evaluation.mesh_metrics import mesh_metrics
 
+    keys = ("chamfer", "fscore", "normal_consistency")
     if not mesh_path.exists():
-        return {"chamfer": None, "fscore": None, "normal_consistency": None}
+        return {k: None for k in keys} | {f"{k}_whole": None for k in keys}
     est = trimesh.load(mesh_path, force="mesh", process=False)
     est.apply_transform(track[t0])
     true = trimesh.load(truth.folder / truth.model_of_name[name], force="mesh", process=False)
     true.apply_transform(np.array(truth.poses[t0]["T_world_object"][name]))
-    return {k2: round(v, 4) for k2, v in mesh_metrics(est, true, seed=seed).items()}
+    whole = mesh_metrics(est, true, seed=seed, whole=True)
+    return ({k2: round(v, 4) for k2, v in mesh_metrics(est, true, seed=seed).items()}
+            | {f"{k}_whole": round(whole[k], 4) for k in keys})
 
 
 @dataclass

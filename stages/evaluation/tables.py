@@ -13,7 +13,7 @@ from __future__ import annotations
 from pathlib import Path
 
 _CSV_HEADER = ("object,method,rot_mean_deg,rot_max_deg,trans_mean_cm,trans_max_cm,chamfer,fscore,normal_consistency,"
-               "mask_iou")
+               "mask_iou,chamfer_whole,fscore_whole,normal_consistency_whole")
 
 
 def _f(v, fmt):
@@ -79,15 +79,19 @@ def geometry_table(results: dict, mf_results: dict, discovery: dict) -> list[str
     """Table II's lines (the meshes' geometry and the masks per object, the baseline's and
     ours), then the discovery counts."""
     lines = ["Table II: geometry and segmentation (C.D. x1000 m², F-score at 1 cm, N.C.; mask IoU: MF = the "
-             "initial flow masks it was given, ours = rendered)", "",
-             "| object | method | C.D. | F-score | N.C. | mask IoU |", "|---|---|---|---|---|---|"]
+             "initial flow masks it was given, ours = rendered). Each geometry figure on the true model's visible "
+             "outer surface, then on its whole mesh as it is (inner faces of a multi-part model included)", "",
+             "| object | method | C.D. visible / whole | F-score visible / whole | N.C. visible / whole | mask IoU |",
+             "|---|---|---|---|---|---|"]
     for name, r in results.items():
         for method, x in ([("MF", mf_results[name])] if name in mf_results else []) + [("ours", r)]:
-            lines.append(f"| {name} | {method} | {_f(x.get('chamfer'), '.4f')} | {_f(x.get('fscore'), '.3f')} | "
-                         f"{_f(x.get('normal_consistency'), '.3f')} | {x['mask_iou']:.3f} |")
+            cells = [f"{_f(x.get(k), fmt)} / {_f(x.get(k + '_whole'), fmt)}"
+                     for k, fmt in (("chamfer", ".4f"), ("fscore", ".3f"), ("normal_consistency", ".3f"))]
+            lines.append(f"| {name} | {method} | {' | '.join(cells)} | {x['mask_iou']:.3f} |")
     d = discovery
     lines += ["", f"Discovery: movable objects found {d['movable_found']}/{d['movable']}, "
-                  f"immovable proposals pruned {d['immovable_pruned']}/{d['immovable']}"]
+                  f"immovable proposals pruned {d['immovable_pruned']}/{d['immovable']}, "
+                  f"proposals never poked {d.get('not_poked', 0)}"]
     return lines
 
 
@@ -97,11 +101,12 @@ def reconstruction_csv(init_results: dict, results: dict, mf_results: dict) -> l
     for name in results:
         i = init_results[name]
         csv.append(f"{name},init,{i['rot_mean_deg']},{i['rot_max_deg']},{i['trans_mean_cm']},{i['trans_max_cm']},"
-                   f",,,{i['mask_iou']}")
+                   f",,,{i['mask_iou']},,,")
         for method, x in _methods(name, init_results, results, mf_results)[1:]:
             csv.append(f"{name},{method},{x['rot_mean_deg']},{x['rot_max_deg']},{x['trans_mean_cm']},"
                        f"{x['trans_max_cm']},{x.get('chamfer')},{x.get('fscore')},{x.get('normal_consistency')},"
-                       f"{x['mask_iou']}")
+                       f"{x['mask_iou']},{x.get('chamfer_whole')},{x.get('fscore_whole')},"
+                       f"{x.get('normal_consistency_whole')}")
     return csv
 
 
