@@ -88,3 +88,29 @@ def place_scene_objects(p: SceneParams, out: Path, progress: Callable[..., Any])
             **object_pose_dict(T),
         })
     return objects
+
+
+def place_world_objects(scene: SceneParams, out: Path, progress: Callable[..., Any],
+                        log) -> tuple[SceneParams, list[dict]]:
+    """``place_scene_objects``; for a generated scene (``scene.generator.enabled``) it drops
+    the last movable object while they cannot be placed (never below ``generator.movable``'s
+    fewest, never a fixed one). (The scene as placed, its ``world.json`` objects); placement's
+    error when even the fewest do not fit."""
+    import dataclasses
+    import shutil
+
+    if not scene.generator.enabled:
+        return scene, place_scene_objects(scene, out, progress)
+    log.info("generated scene %d: %s", scene.generator.seed, ", ".join(o.name for o in scene.objects))
+    fewest = min(scene.generator.movable)
+    while True:
+        try:
+            return scene, place_scene_objects(scene, out, progress)
+        except ValueError as exc:
+            movable = [i for i, o in enumerate(scene.objects) if not o.fixed]
+            if len(movable) <= fewest:
+                raise ValueError(f"generated scene {scene.generator.seed}: {exc}") from exc
+            dropped = scene.objects[movable[-1]]
+            log.warning("generated scene %d: %s does not fit, dropped (%s)", scene.generator.seed, dropped.name, exc)
+            shutil.rmtree(out / "objects" / dropped.name, ignore_errors=True)
+            scene = dataclasses.replace(scene, objects=[o for o in scene.objects if o is not dropped])

@@ -20,6 +20,7 @@ from stages.geometry.camera import PinholeCamera, gl_view_matrix, linearize_gl_d
 from stages.sim.depth_noise import DepthNoiseParams, apply_depth_noise
 from stages.geometry.transforms import pose_to_transform, transform_to_pose
 from stages.sim.object_models import ObjectSpec, procedural_texture
+from stages.sim.scene_generator import GeneratorParams
 from stages.robot.ur5_model import UR5_URDF, PusherParams
 
 
@@ -96,9 +97,15 @@ class SceneParams:
     placement: PlacementParams = field(default_factory=PlacementParams)
     depth_noise: DepthNoiseParams = field(default_factory=DepthNoiseParams)
     physics: PhysicsParams = field(default_factory=PhysicsParams)
+    # towards the renderer's directional light, world frame (need not be unit length)
+    light_direction: tuple[float, float, float] = (0.4, -0.3, 1.0)
+    # draws objects, camera, gap, table texture and light from a seed when enabled
+    generator: GeneratorParams = field(default_factory=GeneratorParams)
 
 
 # ----------------------------------------------------------------------------- world
+DEFAULT_LIGHT = [0.4, -0.3, 1.0]  # towards the light where world.json names no "light_direction"
+
 @dataclass
 class Observation:
     rgb: np.ndarray  # (H, W, 3) uint8
@@ -182,7 +189,7 @@ class SimWorld:
         w, h = self.camera.width, self.camera.height
         _, _, rgba, depth_buf, seg = p.getCameraImage(
             w, h, viewMatrix=self._view, projectionMatrix=self._proj, renderer=p.ER_TINY_RENDERER,
-            shadow=0, lightDirection=[0.4, -0.3, 1.0], physicsClientId=self.cid,
+            shadow=0, lightDirection=self.desc.get("light_direction", DEFAULT_LIGHT), physicsClientId=self.cid,
         )
         rgb = np.asarray(rgba, dtype=np.uint8).reshape(h, w, 4)[..., :3].copy()
         depth_buf = np.asarray(depth_buf, dtype=np.float64).reshape(h, w)
