@@ -55,6 +55,7 @@ def run_seed(store: Path, seed: int, extra: list[str]) -> dict:
         "immovable": len(immovable),
         "immovable_kept": sorted(found & immovable),
         "unmatched_proposals": sorted(p for p, o in obj_of.items() if o is None),
+        "not_poked": sorted(str(obj_of.get(p)) for p in metrics.get("not_poked", [])),
         "contacts_non_target_steps": sum(metrics["sim"]["contacts_non_target_steps"].values()),
         "contacts_by_object": metrics["sim"]["contacts_non_target_steps"],
         "yaw_deg": {k: round(v, 1) for k, v in metrics["sim"]["accumulated_yaw_deg"].items() if k in movable},

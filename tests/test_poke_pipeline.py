@@ -77,7 +77,8 @@ def test_tiny_chain_discovers_the_object_and_records_ros2(tiny_store):
     gt = Path(m["path"]) / "gt"
     assert len(list((gt / "segmentation").glob("*.png"))) == frames
     assert len(json.loads((gt / "poses.json").read_text())["frames"]) == frames
-    assert json.loads((gt / "gt.json").read_text())["proposals"]["0"] == {"object": "box", "movable": True}
+    assert json.loads((gt / "gt.json").read_text())["proposals"]["0"] == {"object": "box", "movable": True,
+                                                                         "pokes_executed": 2}
     assert metrics["sim"]["contacts_non_target_steps"] == {}
 
 
@@ -260,7 +261,8 @@ def test_tiny_reconstruction_learns_and_its_mesh_lies_on_the_box(tiny_store):
                         "normal_consistency", "mask_iou"}
     assert box["fscore"] > 0.3 and box["chamfer"] < 1.0  # near the true box (loose: a tiny, short run)
     assert box["mask_iou"] > 0.5
-    assert ev["discovery"] == {"movable_found": 1, "movable": 1, "immovable_pruned": 0, "immovable": 0}
+    assert ev["discovery"] == {"movable_found": 1, "movable": 1, "immovable_pruned": 0, "immovable": 0,
+                               "not_poked": 0}
     table = _evaluate_table(tiny_store, "reconstruction")
     assert "| box | ours |" in table and "Table II" in table
     # the tiny scene's box stays in view: every kept frame counts, and the in-view figures are the figures

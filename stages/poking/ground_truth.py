@@ -29,9 +29,11 @@ def match_proposals(proposals_dir: Path, gt_dir: Path, desc: dict) -> dict[int, 
 
 
 def write_ground_truth(gt_dir: Path, desc: dict, world_dir: Path, frames: list[dict],
-                       proposal_objects: dict[int, str | None], contacts: dict[str, int]) -> None:
-    """Write ``gt.json`` (objects, proposal id -> object, ``contacts``: physics steps of arm
-    contact per non-target object) and ``poses.json`` (``frames``: each recorded frame's
+                       proposal_objects: dict[int, str | None], contacts: dict[str, int],
+                       pokes_executed: dict[int, int] | None = None) -> None:
+    """Write ``gt.json`` (objects, proposal id -> object, whether it is movable and how many
+    pokes it got, ``contacts``: physics steps of arm contact per non-target object) and
+    ``poses.json`` (``frames``: each recorded frame's
     object poses, 4x4 metres) into ``gt_dir``, and
     copy each object's model folder from ``world_dir`` to ``gt_dir/objects/<name>``."""
     objs = []
@@ -46,7 +48,8 @@ def write_ground_truth(gt_dir: Path, desc: dict, world_dir: Path, frames: list[d
         "segmentation": "segmentation/%06d.png: 0 background, k = objects[k-1].label, 255 robot",
         "objects": objs,
         "proposals": {str(pid): {"object": name, "movable": bool(name) and not next(
-            o["fixed"] for o in desc["objects"] if o["name"] == name)} for pid, name in proposal_objects.items()},
+            o["fixed"] for o in desc["objects"] if o["name"] == name),
+            "pokes_executed": (pokes_executed or {}).get(pid, 0)} for pid, name in proposal_objects.items()},
         "contacts_non_target_steps": contacts,
     }
     (gt_dir / "gt.json").write_text(json.dumps(gt, indent=2))

@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pipeline.params import non_negative, param, positive
+from pipeline.params import choice, non_negative, param, positive
 from stages.perception.discovery import TrackParams
 
 
@@ -39,6 +39,18 @@ class PokingParams:
     # height. An object pushed out of view can be neither tracked nor reconstructed there
     # (Algorithm 1 alone can push an object off the image). < 0: no such check (the paper's)
     keep_in_view_margin_px: float = param(10.0)
+    # "adaptive": where Algorithm 1 and its fallbacks are all unsafe, a push that takes the
+    # object away from its nearest neighbour (clearance_directions directions round it); and
+    # pokes past N_p, up to max_iterations, while the camera has seen the object from a spread
+    # of directions (its own frame, from the tracked motion) under min_view_spread_deg.
+    # "paper": Algorithm 1 and its fallbacks, N_p pokes
+    policy: str = choice("adaptive", "paper", "adaptive")
+    max_iterations: int = positive(8)
+    # the largest angle (deg) between two of the camera's viewing directions in the object's
+    # frame over its rests: 40 deg is a turn of 58 deg about the vertical seen from 45 deg above
+    min_view_spread_deg: float = param(40.0, ge=0, le=180)
+    clearance_directions: int = positive(16)
+    min_clearance_gain_m: float = positive(0.01)  # a clearance push must widen the gap this much
     track: TrackParams = field(default_factory=TrackParams)  # box update after each poke
 
 
@@ -91,13 +103,81 @@ def candidate_pokes(g: PokeGeometry, corners: np.ndarray,
     return out
 
 
+def _box_gap(corners: np.ndarray, others: list[np.ndarray]) -> float:
+    """The smallest distance (m) from box ``corners`` (4, 2) to any of ``others`` (inf if none)."""
+    return min((_boxes_distance(corners, o) for o in others), default=np.inf)
+
+
+def clearance_pokes(corners: np.ndarray, others: list[np.ndarray], p: PokingParams, shortened: float = 1.0,
+                    centre_xy: np.ndarray | None = None) -> list[tuple[str, PokeGeometry, float]]:
+    """Pushes that take the box ``corners`` (4, 2) away from its neighbours ``others`` (their
+    boxes), then pushes towards ``centre_xy`` (the middle of the table region, if given):
+    (mode, geometry, gain in m). The first kind widens the gap to the nearest neighbour by at
+    least ``p.min_clearance_gain_m``, largest gain first; the second heads within 45 deg of
+    the centre, the most direct first, for an object near the region's or the image's edge.
+    Each pushes along one of ``p.clearance_directions`` directions at a point a third of the
+    way off the centre line of the box's back face (so it turns the object too), from ``d_s``
+    behind it to ``d_p`` (times ``shortened``) past it, in units of the box's long side as
+    Algorithm 1's."""
+    B = np.asarray(corners, dtype=float)[:, :2]
+    c = B.mean(axis=0)
+    long_side = float(max(np.linalg.norm(B - np.roll(B, 1, axis=0), axis=1)))
+    gap0 = _box_gap(B, others)
+    to_centre = None if centre_xy is None else np.asarray(centre_xy, dtype=float)[:2] - c
+    away, inward = [], []
+    for k in range(p.clearance_directions):
+        a = 2 * np.pi * k / p.clearance_directions
+        u = np.array([np.cos(a), np.sin(a)])
+        push = u * long_side * p.poke_distance * shortened
+        gain = _box_gap(B + push, others) - gap0
+        deg = f"{np.degrees(a):.0f}"
+        if gain >= p.min_clearance_gain_m:
+            away += [(f"clearance-{deg}{t}", g, float(gain)) for t, g in _side_pokes(B, c, u, push, long_side, p)]
+        elif to_centre is not None and np.linalg.norm(to_centre) > 1e-6:
+            align = float(u @ to_centre / np.linalg.norm(to_centre))
+            if align >= np.cos(np.pi / 4):
+                inward += [(f"recentre-{deg}{t}", g, -align) for t, g in _side_pokes(B, c, u, push, long_side, p)]
+    away.sort(key=lambda m: -m[2])
+    inward.sort(key=lambda m: m[2])
+    return away + [(mode, g, 0.0) for mode, g, _ in inward]
+
+
+def _side_pokes(B: np.ndarray, c: np.ndarray, u: np.ndarray, push: np.ndarray, long_side: float,
+                p: PokingParams) -> list[tuple[str, PokeGeometry]]:
+    """The two pokes along unit ``u`` at a third of the back face's half width either side of
+    its centre line (``+`` / ``-``), pushing by ``push`` (2,) past the contact point."""
+    across = np.array([-u[1], u[0]])
+    back = float(((B - c) @ -u).max())
+    half_width = float(np.ptp((B - c) @ across)) / 2
+    d = u * long_side
+    a = float(np.degrees(np.arctan2(u[1], u[0])))
+    out = []
+    for tag, side in (("+", 1.0), ("-", -1.0)):
+        contact = c - u * back + across * side * half_width / 3
+        out.append((tag, PokeGeometry(contact, contact, a, d, contact, contact - d * p.start_distance, contact + push)))
+    return out
+
+
+def view_spread_deg(R_world_object: list[np.ndarray], view_world: np.ndarray) -> float:
+    """The largest angle (deg) between two of the camera's viewing directions in the object's
+    frame: ``view_world`` (3,) is the direction from the object to the camera in the world,
+    ``R_world_object`` the object's orientations (3, 3) at its rests, relative to the first."""
+    v = np.asarray(view_world, dtype=float)
+    v = v / max(np.linalg.norm(v), 1e-12)
+    dirs = np.array([np.asarray(R).T @ v for R in R_world_object])
+    cos = np.clip(dirs @ dirs.T, -1.0, 1.0)
+    return float(np.degrees(np.arccos(cos.min())))
+
+
 def obstacle_boxes(boxes: dict[int, np.ndarray], camera_xyz: np.ndarray, keep: int) -> dict[int, np.ndarray]:
     """Boxes of the proposals as obstacles. The camera sees only an object's near side, so
     each box but ``keep``'s is extended away from the camera until it is as deep, along the
-    view, as it is wide across it (a cylinder seen from the front is as deep as wide)."""
+    view, as it is wide across it (a cylinder seen from the front is as deep as wide), but
+    never over the centre of another proposal's seen box: where the camera sees another
+    object is not the hidden back of this one."""
     out = {}
-    for pid, corners in boxes.items():
-        corners = np.asarray(corners, dtype=float)
+    seen = {pid: np.asarray(c, dtype=float)[:, :2] for pid, c in boxes.items()}
+    for pid, corners in seen.items():
         if pid == keep:
             out[pid] = corners
             continue
@@ -105,17 +185,26 @@ def obstacle_boxes(boxes: dict[int, np.ndarray], camera_xyz: np.ndarray, keep: i
         view = c - np.asarray(camera_xyz)[:2]
         view /= max(np.linalg.norm(view), 1e-9)
         across = np.array([-view[1], view[0]])
-        depth = np.ptp(corners @ view)
-        width = np.ptp(corners @ across)
-        extra = max(width - depth, 0.0)
-        # the far side of the box moves away from the camera by ``extra``
-        far = (corners - c) @ view > 0
-        ext = corners.copy()
-        ext[far] += view * extra
-        if not far.any() or far.all():
-            ext = corners + view * extra * 0.5
-        out[pid] = _bounding_rectangle(np.vstack([corners, ext]))
+        extra = max(np.ptp(corners @ across) - np.ptp(corners @ view), 0.0)
+        others = [b.mean(axis=0) for q, b in seen.items() if q != pid and not _point_in_box(b.mean(axis=0), corners)]
+        for _ in range(8):  # shrink until the extension covers no other seen box's centre
+            ext = _extended(corners, c, view, extra)
+            if extra <= 1e-4 or not any(_point_in_box(o, ext) for o in others):
+                break
+            extra *= 0.5
+        out[pid] = ext if extra > 1e-4 else corners
     return out
+
+
+def _extended(corners: np.ndarray, c: np.ndarray, view: np.ndarray, extra: float) -> np.ndarray:
+    """``corners`` (4, 2) with the side away from the camera (along unit ``view``) moved
+    ``extra`` metres farther: the bounding rectangle of both."""
+    far = (corners - c) @ view > 0
+    ext = corners.copy()
+    ext[far] += view * extra
+    if not far.any() or far.all():
+        ext = corners + view * extra * 0.5
+    return _bounding_rectangle(np.vstack([corners, ext]))
 
 
 def _bounding_rectangle(points: np.ndarray) -> np.ndarray:

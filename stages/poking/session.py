@@ -21,8 +21,8 @@ from stages.geometry.registration import one_openmp_thread
 from stages.geometry.transforms import make_transform, rotation_about_z, yaw_of
 from stages.perception.discovery import Plane, Proposal, ProposalParams, TrackFrame, track_proposal
 from stages.poking.ground_truth import ROBOT_LABEL, accumulated_yaw, match_proposals, write_ground_truth
-from stages.poking.policy import (PokingParams, candidate_pokes, check_path_clear, inside_region, moved_box_in_view,
-                                  obstacle_boxes, poke_start_end, poking_order)
+from stages.poking.policy import (PokingParams, candidate_pokes, check_path_clear, clearance_pokes, inside_region,
+                                  moved_box_in_view, obstacle_boxes, poke_start_end, poking_order, view_spread_deg)
 from stages.poking.recorder import PokeRecorder
 from stages.robot.interface import RobotError
 from stages.sim.world import SceneParams
@@ -44,6 +44,9 @@ class ProposalState:
     pruned: bool = False
     moved_once: bool = False
     notes: list[str] = field(default_factory=list)
+    # its orientations at rest (3, 3) relative to the first, from the tracked motion
+    rests: list[np.ndarray] = field(default_factory=lambda: [np.eye(3)])
+    last_skip: str = ""  # why its last poke was skipped
 
 
 def run_poking(*, world_dir: Path, proposals_dir: Path, scene: SceneParams, proposal_params: ProposalParams,
@@ -76,7 +79,8 @@ def run_poking(*, world_dir: Path, proposals_dir: Path, scene: SceneParams, prop
         proposal_objects = match_proposals(proposals_dir, gt_dir, desc)
         order = poking_order(np.array([pr.centre for pr in proposals]), plane.corner_world)
         log.info("poking order: %s", order)
-        bar = progress(total=len(order) * poking.iterations, desc="pokes", unit="poke")
+        most = poking.max_iterations if poking.policy == "adaptive" else poking.iterations
+        bar = progress(total=len(order) * max(most, poking.iterations), desc="pokes", unit="poke")
         run.poke_all(order, proposal_objects, bar)
         bar.close()
         rec_frames = run.rec.frames
@@ -87,7 +91,9 @@ def run_poking(*, world_dir: Path, proposals_dir: Path, scene: SceneParams, prop
 
         iio.imwrite(preview_path, draw_proposals(first_rgb, proposals, run.camera, run.world.T_world_cam, plane,
                                                  run.arrows))
-        write_ground_truth(gt_dir, desc, world_dir, run.rec.gt_frames, proposal_objects, contacts)
+        not_poked = run.report_not_poked()
+        write_ground_truth(gt_dir, desc, world_dir, run.rec.gt_frames, proposal_objects, contacts,
+                           {pid: s.executed for pid, s in states.items()})
     log_path.write_text(json.dumps(run.entries, indent=2))
     yaw_acc = accumulated_yaw(run.entries, proposal_objects)
     return {
@@ -95,6 +101,8 @@ def run_poking(*, world_dir: Path, proposals_dir: Path, scene: SceneParams, prop
         "proposals": len(proposals),
         "pruned": sorted(pid for pid, s in states.items() if s.pruned),
         "discovered": sorted(pid for pid, s in states.items() if s.moved_once),
+        "not_poked": not_poked,
+        "view_spread_deg": {str(pid): round(run.view_spread(s), 1) for pid, s in states.items()},
         "pokes_executed": {str(pid): s.executed for pid, s in states.items()},
         "pokes_skipped": {str(pid): s.skipped for pid, s in states.items()},
         "protective_stops": sum(s.stopped for s in states.values()),
@@ -134,22 +142,59 @@ class _PokingRun:
         self.entries: list[dict] = []
 
     def poke_all(self, order: list[int], proposal_objects: dict[int, str | None], bar) -> None:
-        """Poke the proposals in ``order``; one without a safe poke is tried once more at the end
-        (the others may have moved out of the way)."""
+        """Poke the proposals in ``order``; one without a safe poke is tried again at the end
+        (the others may have moved out of the way): once with the paper's policy, and with the
+        adaptive one again whenever some poke ran since it was put back."""
         queue = deque((pid, 0) for pid in order)  # (proposal, its next poke iteration)
-        deferred: set[int] = set()
+        deferred: dict[int, int] = {}  # proposal -> pokes executed in all when it was put back
+        adaptive = self.poking.policy == "adaptive"
         while queue:
             pid, first_it = queue.popleft()
             target_name = proposal_objects.get(pid)
-            for it in range(first_it, self.poking.iterations):
+            it = first_it
+            while self._wants_another_poke(self.states[pid], it):
                 outcome = self._poke_once(pid, it, target_name, bar)
                 if outcome == _UNSAFE:
-                    if pid not in deferred:
-                        deferred.add(pid)
+                    done = self._executed_total()
+                    if pid not in deferred or (adaptive and deferred[pid] < done):
+                        deferred[pid] = done
                         queue.append((pid, it))
                     break
                 if outcome == _DONE:
                     break
+                it += 1
+
+    def _executed_total(self) -> int:
+        return sum(s.executed for s in self.states.values())
+
+    def _wants_another_poke(self, st: ProposalState, it: int) -> bool:
+        """Poke ``it`` is due: under N_p, or (adaptive policy) under ``max_iterations`` while the
+        proposal has moved but been seen from too narrow a spread of directions."""
+        p = self.poking
+        if it < p.iterations:
+            return True
+        return (p.policy == "adaptive" and it < p.max_iterations and st.moved_once
+                and self.view_spread(st) < p.min_view_spread_deg)
+
+    def view_spread(self, st: ProposalState) -> float:
+        """The spread (deg) of the camera's viewing directions in the proposal's own frame."""
+        view = self.world.T_world_cam[:3, 3] - st.proposal.points.mean(axis=0)
+        return view_spread_deg(st.rests, view)
+
+    def report_not_poked(self) -> list[int]:
+        """Proposals without an executed poke that were not pruned: logged, written to the poke
+        log and the recording as ``not poked`` with the reason; their ids."""
+        out = []
+        for pid, st in self.states.items():
+            if st.executed or st.pruned:
+                continue
+            why = st.last_skip or "no poke was attempted"
+            self.log.warning("proposal %d was never poked (neither movable nor pruned): %s", pid, why)
+            event = {"proposal": pid, "phase": "not_poked", "reason": why}
+            self.writer.write_poke_event(self.session.stamp_ns(), event)
+            self.entries.append({"proposal": pid, "status": "not poked", "reason": why})
+            out.append(pid)
+        return out
 
     def _poke_once(self, pid: int, it: int, target_name: str | None, bar) -> str:
         """Poke ``it`` of proposal ``pid``: choose a safe poke, execute it, update the box."""
@@ -158,6 +203,7 @@ class _PokingRun:
         chosen, why = self._choose_poke(st, geom)
         if chosen is None:
             st.skipped += 1
+            st.last_skip = why
             event = {"proposal": pid, "iteration": it, "r_deg": geom.r_deg}
             self.log.warning("proposal %d poke %d skipped: %s", pid, it, why)
             self._record_skip(event, why)
@@ -177,6 +223,7 @@ class _PokingRun:
                 self.writer.write_poke_event(self.session.stamp_ns(), {**event, "phase": "pruned"})
             return _DONE
         st.moved_once = True
+        st.rests.append(result.T_world[:3, :3] @ st.rests[-1])
         st.proposal = Proposal(pid, result.points, result.corners, st.proposal.height_m)
         return _NEXT
 
@@ -185,15 +232,33 @@ class _PokingRun:
         height above the plane, or None and why each candidate is unsafe."""
         poking, plane = self.poking, self.plane
         reasons = []
-        for mode, g in candidate_pokes(geom, st.proposal.corners, poking.shortened_pokes):
+        candidates = candidate_pokes(geom, st.proposal.corners, poking.shortened_pokes)
+        if poking.policy == "adaptive":
+            candidates += self._clearance_candidates(st)
+        for mode, g in candidates:
             s3 = np.r_[g.start, _plane_z(plane, g.start) + poking.tool_height_m]
             e3 = np.r_[g.end, _plane_z(plane, g.end) + poking.tool_height_m]
             ok, why = _check_poke(self.arm, st, self.states, s3, e3, plane, self.pp, poking, self.scene, self.ready,
                                   self.world.T_world_cam, g.contact, self.camera)
             if ok:
                 return (mode, g, s3, e3), ""
-            reasons.append(f"{mode}: {why}")
+            kind = mode.split("-")[0]
+            if kind not in ("clearance", "recentre") or not any(r.startswith(kind) for r in reasons):
+                reasons.append(f"{mode}: {why}")  # the first push of a kind stands for all of its kind
         return None, "; ".join(reasons)
+
+    def _clearance_candidates(self, st: ProposalState) -> list[tuple[str, object]]:
+        """Pushes away from the neighbours, then towards the table region's middle (full, then
+        shortened)."""
+        seen = {pid: s.proposal.corners for pid, s in self.states.items()}
+        boxes = obstacle_boxes(seen, self.world.T_world_cam[:3, 3], keep=st.proposal.id)
+        others = [b for pid, b in boxes.items() if pid != st.proposal.id]
+        centre = (np.asarray(self.pp.region_min, dtype=float) + np.asarray(self.pp.region_max, dtype=float)) / 2
+        out = []
+        for f in (1.0, *self.poking.shortened_pokes):
+            out += [(mode if f == 1.0 else f"{mode}-x{f:g}", g)
+                    for mode, g, _ in clearance_pokes(st.proposal.corners, others, self.poking, f, centre)]
+        return out
 
     def _record_skip(self, event: dict, why: str) -> None:
         self.writer.write_poke_event(self.session.stamp_ns(), {**event, "phase": "skipped", "reason": why})
