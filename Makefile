@@ -6,7 +6,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 POKE   := $(BIN)/poke
 
-.PHONY: setup test test-fast reconstruct memorize bench-memorize ablation-memorize status bench bench-discovery bench-recon bench-seeds bench-determinism ablation clean-venv
+.PHONY: setup test test-fast reconstruct memorize bench-memorize ablation-memorize status bench bench-discovery bench-recon bench-seeds bench-scenes bench-determinism ablation clean-venv
 
 setup: $(STAMP)
 
@@ -52,6 +52,10 @@ bench-recon: setup
 
 bench-seeds: setup
 	$(BIN)/python bench/seed_spread.py $(ARGS)
+
+# The DAG over the 12 generated report scenes: poking, discovery, every per-object figure.
+bench-scenes: setup
+	$(BIN)/python bench/scenes.py $(ARGS)
 
 # `reconstruct --force` three times on the default, and whether the checkpoints' bytes agree.
 bench-determinism: setup
