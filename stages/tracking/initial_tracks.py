@@ -123,19 +123,32 @@ class Observations:
     def above_table(self, points_w: np.ndarray) -> np.ndarray:
         return points_w[points_w @ self.normal + self.offset > self.table_clearance_m]
 
-    def rest_view(self, frames: list[int], min_share: float) -> RestView:
+    def rest_view(self, frames: list[int], min_share: float, colour_frames: int = 5,
+                  colour_blur_px: float = 1.0) -> RestView:
         """What the camera shows over ``frames`` of a rest: their depth averaged per pixel
         without the robot's pixels (where at least ``min_share`` of them measured it); its
-        world points off the table, and a visibility test."""
+        world points off the table, a visibility test, and the colour of ``colour_frames`` of
+        them averaged the same way (read when first asked for: ``photometric.mean_colour_image``)."""
         from stages.geometry.registration import visible_in_depth
         from stages.geometry.transforms import transform_points
-        from stages.tracking.rest_registration import mean_depth
+        from stages.tracking.photometric import colours_at, mean_colour_image
+        from stages.tracking.rest_registration import evenly_spaced, mean_depth
 
         d = mean_depth(np.stack([self.depth_of(t) for t in frames]), np.stack([self.robot_mask(t) for t in frames]),
                        min_share)
         T_cw, cam = np.linalg.inv(self.T_wc), self.camera
+        image = {}
+
+        def colour_of(points_w: np.ndarray) -> np.ndarray:
+            if "rgb" not in image:
+                picks = evenly_spaced(frames, colour_frames)
+                image["rgb"] = mean_colour_image(np.stack([self.rec.frame(t).rgb for t in picks]),
+                                                 np.stack([self.robot_mask(t) for t in picks]), colour_blur_px)
+            return colours_at(cam, transform_points(T_cw, points_w), image["rgb"])
+
         return RestView(self.above_table(transform_points(self.T_wc, cam.backproject(d)[0])),
-                        lambda points_w, tol: visible_in_depth(cam, transform_points(T_cw, points_w), d, tol))
+                        lambda points_w, tol: visible_in_depth(cam, transform_points(T_cw, points_w), d, tol),
+                        colour_of)
 
 
 def flow_step(obs: Observations, flow_dir: Path, t: int, obj: int, T: np.ndarray, model: np.ndarray,
@@ -232,7 +245,7 @@ def register_rests(obs: Observations, obj: int, track: np.ndarray, kept: list[in
     (``rest_registration.register_rest_segments``) against the object's points at its first
     pose: its proposal's points ``proposal_w`` (N, 3, world, clustered before the first poke),
     or without them, its largest mask among the kept frames at the first pose. Returns (the
-    track, the segments' results as dicts)."""
+    track, the segments' results as dicts, what the symmetry test found)."""
     from stages.geometry.transforms import transform_points
     from stages.tracking.rest_registration import register_rest_segments
 
@@ -244,11 +257,17 @@ def register_rests(obs: Observations, obj: int, track: np.ndarray, kept: list[in
         t_model = max(at_first, key=lambda t: int((obs.label_of[t] == obj + 1).sum()))
         seen = obs.label_of[t_model] == obj + 1
         model_w = obs.above_table(obs.masked_points(t_model, seen & ~obs.robot_mask(t_model)))
+    sym = p.rest_registration.symmetry
+
+    def view_of(frames: list[int], min_share: float) -> RestView:
+        return obs.rest_view(frames, min_share, sym.colour_frames, sym.colour_blur_px)
+
     result = register_rest_segments(track, kept, transform_points(np.linalg.inv(track[first]), model_w),
-                                    obs.rest_view, p.rest_registration, up=obs.normal)
-    log.info("object %s: rest segments %s", obj, ", ".join(
-        f"{r.first}-{r.last} {r.outcome} ({r.rotation_deg:.1f} deg)" for r in result.segments) or "none")
-    return result.track, [r.as_dict() for r in result.segments]
+                                    view_of, p.rest_registration, up=obs.normal)
+    log.info("object %s: rest segments %s; symmetry %s", obj, ", ".join(
+        f"{r.first}-{r.last} {r.outcome} ({r.rotation_deg:.1f} deg)" for r in result.segments) or "none",
+        result.symmetry)
+    return result.track, [r.as_dict() for r in result.segments], result.symmetry
 
 
 def track_objects(rec, masks_dir: Path, flow_dir: Path, robot_dir: Path, proposals_dir: Path, kept: list[int],
@@ -289,7 +308,7 @@ def track_objects(rec, masks_dir: Path, flow_dir: Path, robot_dir: Path, proposa
         track, stats[str(obj)] = chain_track(obs, flow_dir, obj, kept, n, poked_other, p, progress)
         if p.rest_registration.enabled:
             first = stats[str(obj)]["first_frame"]
-            track, stats[str(obj)]["rest_segments"] = register_rests(
+            track, stats[str(obj)]["rest_segments"], stats[str(obj)]["symmetry"] = register_rests(
                 obs, obj, track, kept, first, proposal_points.get(f"proposal_{obj}"), p, log)
         tracks[obj] = smooth_motion_frames(track, kept, p.motion_smoothing_frames, p.rest_registration.min_frames,
                                            p.motion_smoothing_order)

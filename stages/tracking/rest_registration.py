@@ -46,6 +46,33 @@ from pipeline.params import non_negative, param, positive, share
 from stages.geometry.registration import icp, translation_constraint, voxel_merge
 from stages.geometry.transforms import (invert, matrix_to_quat, matrix_to_rotvec, quat_to_matrix, rotation_angle,
                                         rotvec_to_matrix, transform_points)
+from stages.tracking.photometric import ColouredPoints, SymmetricRests
+from stages.tracking.symmetry import drop_twist, revolution_axis
+
+
+@dataclass
+class SymmetryParams:
+    """An object whose first rest's points are a surface of revolution about the table normal
+    (``stages.tracking.symmetry``) has each rest's turn about that axis measured from its
+    colour (``stages.tracking.photometric``), ICP's part of it dropped."""
+
+    enabled: bool = True
+    # the points turned by each of these angles (one way or the other) must land within
+    # tolerance_m of the surface, at least min_share of them, for the axis to count
+    test_angles_deg: tuple[float, ...] = positive((30.0, 45.0, 60.0))
+    tolerance_m: float = positive(0.0025)
+    min_share: float = share(0.95)
+    search_deg: float = positive(60.0)  # the colour search's range about the carried turn, either way
+    search_step_deg: float = positive(2.0)  # its coarse grid; the fine grid is a tenth of it
+    min_correlation: float = share(0.4)  # a weaker colour agreement keeps the carried turn
+    min_points: int = positive(200)  # fewer coloured points seen: the carried turn is kept
+    max_points: int = positive(6000)  # coloured points kept of the object (thinned evenly)
+    # each moving frame between two rests is turned too, by its own colour, within this of its
+    # interpolated pose (deg; 0 = the interpolation alone): the chain undershoots during a push
+    moving_search_deg: float = non_negative(20.0)
+    colour_frames: int = positive(5)  # frames of a rest whose colour is averaged (evenly spaced)
+    # Gaussian blur of that colour (pixels): texture finer than the points' spacing is not compared
+    colour_blur_px: float = non_negative(1.0)
 
 
 @dataclass
@@ -82,16 +109,20 @@ class RestRegistrationParams:
     yaw_starts_deg: tuple[float, ...] = param((0.0, -6.0, 6.0), ge=-180, le=180)
     upright_fallback: bool = True  # an unregistered segment keeps its support face on the table
     max_tilt_deg: float = non_negative(20.0)  # a carried tilt above this may be a topple: no fallback
+    symmetry: SymmetryParams = field(default_factory=SymmetryParams)
 
 
 @dataclass
 class RestView:
     """What the camera shows while an object rests: ``points`` (M, 3), world points that may be
     the object (table and robot removed), and ``visible(points_w, tolerance_m)`` -> (N,) bool,
-    which world points (N, 3) its depth image would show (None: every point counts as seen)."""
+    which world points (N, 3) its depth image would show (None: every point counts as seen), and
+    ``colour_of``, the colour it shows at world points."""
 
     points: np.ndarray
     visible: Callable[[np.ndarray, float], np.ndarray] | None = None
+    # colour_of(points_w) -> (N, 3) in [0, 1], NaN where the view has no colour (None: no colour)
+    colour_of: Callable[[np.ndarray], np.ndarray] | None = None
 
 
 def mean_depth(depths: np.ndarray, hidden: np.ndarray | None = None, min_share: float = 0.5) -> np.ndarray:
@@ -134,21 +165,28 @@ class SegmentResult:
     views: int = 0  # frames whose depth was averaged into its view
     yaw_start_deg: float = 0.0  # the start (turn about the table normal) ICP's kept fit began at
     tilt_removed_deg: float = 0.0  # the upright fallback's correction (0: not applied)
+    twist_deg: float | None = None  # a symmetric object's turn about its axis found from its colour
+    colour_correlation: float | None = None  # that turn's colour agreement
 
     def as_dict(self) -> dict:
-        return {"frames": [self.first, self.last], "views": self.views, "yaw_start_deg": self.yaw_start_deg,
+        out = {"frames": [self.first, self.last], "views": self.views, "yaw_start_deg": self.yaw_start_deg,
                 "target_points": self.target_points,
                 "fitness": round(self.fitness, 3), "rotation_deg": round(self.rotation_deg, 2),
                 "shift_cm": round(self.shift_m * 100, 2), "outcome": self.outcome,
                 "tilt_removed_deg": round(self.tilt_removed_deg, 2)}
+        if self.colour_correlation is not None:
+            out.update(twist_deg=round(float(self.twist_deg or 0.0), 2),
+                       colour_correlation=round(self.colour_correlation, 3))
+        return out
 
 
 @dataclass
 class RestRegistration:
-    """Corrected track (n, 4, 4) and the per-segment results."""
+    """Corrected track (n, 4, 4), the per-segment results and what the symmetry test found."""
 
     track: np.ndarray
     segments: list[SegmentResult] = field(default_factory=list)
+    symmetry: dict = field(default_factory=dict)
 
 
 def rest_segments(track: np.ndarray, kept: list[int], min_frames: int) -> list[list[int]]:
@@ -288,7 +326,59 @@ def crop_to_model(view: RestView, model_w: np.ndarray, crop_m: float) -> RestVie
         near = cKDTree(model_w).query(points, distance_upper_bound=crop_m)[0] < crop_m
     else:
         near = np.zeros(0, bool)
-    return RestView(points[near], view.visible)
+    return RestView(points[near], view.visible, view.colour_of)
+
+
+def register_segment(model_w: np.ndarray, target: RestView, seg: list[int], views: int, up: np.ndarray | None,
+                     p: RestRegistrationParams, axis_w=None) -> tuple[SegmentResult, np.ndarray | None]:
+    """ICP of one rest segment's predicted model ``model_w`` (N, 3, world) onto its ``target``
+    view (``register_rest_view``), checked: (its result, the world correction C (4, 4) where
+    it is trusted, else None). With ``axis_w`` (a symmetry axis: point, unit direction, world)
+    ICP's turn about it is dropped and it starts at the predicted pose only."""
+    res = SegmentResult(seg[0], seg[-1], len(target.points), views=views)
+    if len(target.points) < p.min_points:
+        res.outcome = "too few points"
+        return res, None
+    c_w = model_w.mean(axis=0)
+    C, res.fitness, res.yaw_start_deg = register_rest_view(model_w, target, up if axis_w is None else None, p)
+    if axis_w is not None:
+        C = drop_twist(C, *axis_w)
+    res.rotation_deg = float(np.degrees(rotation_angle(C[:3, :3])))
+    res.shift_m = float(np.linalg.norm(C[:3, :3] @ c_w + C[:3, 3] - c_w))
+    if res.fitness < p.min_fitness:
+        res.outcome = "poor fit"
+        return res, None
+    if res.rotation_deg > p.max_rotation_deg:
+        res.outcome = "too large"
+        return res, None
+    if res.shift_m > p.max_shift_m:
+        # point-to-plane ICP slides along flat faces (a box seen on its top and long side has
+        # no constraint along its length); a shift that the normals pin is the chain's drift,
+        # which ICP corrects
+        C, pinned = keep_pinned_shift(C, c_w, transform_points(C, model_w), target.points, p)
+        res.outcome = "registered" if pinned == 3 else "slide removed" if pinned else "rotation only"
+    return res, C
+
+
+def symmetric_setup(model: np.ndarray, T_ref: np.ndarray, segments: list[list[int]],
+                    view_of: Callable[[list[int], float], RestView], up: np.ndarray | None,
+                    p: RestRegistrationParams) -> SymmetricRests:
+    """Whether the object's first-rest ``model`` (N, 3, object frame, at ``T_ref``) is a
+    surface of revolution about the table normal ``up`` (``p.symmetry``), and if so its
+    coloured points from the first segment's view (no colour in the view: no axis)."""
+    q = p.symmetry
+    if not q.enabled or up is None or len(segments) < 2 or len(model) < 50:
+        return SymmetricRests(None, q)
+    axis = revolution_axis(model, T_ref[:3, :3].T @ np.asarray(up, dtype=np.float64), q.test_angles_deg,
+                           q.tolerance_m, 0.0)
+    if axis is None or axis.share < q.min_share:
+        return SymmetricRests(None, q, share=axis.share if axis is not None else None)
+    view = view_of(evenly_spaced(segments[0], p.view_frames), p.model_min_share)
+    if view.colour_of is None:
+        return SymmetricRests(None, q, share=axis.share)
+    empty = ColouredPoints(np.zeros((0, 3)), np.zeros((0, 3)))
+    return SymmetricRests(axis, q, axis.share,
+                          empty.joined(model, view.colour_of(transform_points(T_ref, model)), q.max_points))
 
 
 def register_rest_segments(track: np.ndarray, kept: list[int], model_object: np.ndarray,
@@ -322,39 +412,23 @@ def register_rest_segments(track: np.ndarray, kept: list[int], model_object: np.
     C_world = np.eye(4)
     keys = [(segments[0][0], segments[0][-1], np.eye(4))] if segments else []
     T_ref = track[segments[0][0]] if segments else np.eye(4)
+    sym = symmetric_setup(model, T_ref, segments, view_of, up, p)
     results = []
     for seg in segments[1:]:
         # the track is constant over a rest segment: one predicted model for all its frames
         t = seg[0]
-        guess = C_world @ track[t]
+        guess = sym.predict(track[t], C_world)
         model_w = transform_points(guess, model)
         frames = evenly_spaced(seg, p.view_frames)
         target = crop_to_model(view_of(frames, p.view_min_share), model_w, p.crop_m)
-        res = SegmentResult(seg[0], seg[-1], len(target.points), views=len(frames))
-        if len(target.points) < p.min_points:
-            res.outcome = "too few points"
-        else:
-            c_w = model_w.mean(axis=0)
-            C, res.fitness, res.yaw_start_deg = register_rest_view(model_w, target, up, p)
-            res.rotation_deg = float(np.degrees(rotation_angle(C[:3, :3])))
-            res.shift_m = float(np.linalg.norm(C[:3, :3] @ c_w + C[:3, 3] - c_w))
-            if res.fitness < p.min_fitness:
-                res.outcome = "poor fit"
-            elif res.rotation_deg > p.max_rotation_deg:
-                res.outcome = "too large"
-            else:
-                if res.shift_m > p.max_shift_m:
-                    # point-to-plane ICP slides along flat faces (a box seen on its top and long
-                    # side has no constraint along its length); a shift that the normals pin
-                    # is the chain's drift, which ICP corrects
-                    C, pinned = keep_pinned_shift(C, c_w, transform_points(C, model_w), target.points, p)
-                    res.outcome = "registered" if pinned == 3 else "slide removed" if pinned else "rotation only"
-                D = invert(track[t]) @ C @ guess
-                C_world = C @ C_world
-                registered = transform_points(C, model_w)
-                close = cKDTree(registered).query(target.points)[0] < finest
-                model = voxel_merge(model, transform_points(invert(track[t] @ D), target.points[close]),
-                                    p.model_voxel_m)
+        res, C = register_segment(model_w, target, seg, len(frames), up, p, sym.axis_in_world(guess))
+        if C is not None:
+            D = invert(track[t]) @ C @ guess
+            C_world = C @ C_world
+            registered = transform_points(C, model_w)
+            close = cKDTree(registered).query(target.points)[0] < finest
+            model = voxel_merge(model, transform_points(invert(track[t] @ D), target.points[close]),
+                                p.model_voxel_m)
         unregistered = res.outcome not in ("registered", "slide removed", "rotation only")
         if unregistered and p.upright_fallback and up is not None:
             upright, tilt = upright_pose(track[t] @ D, T_ref, np.asarray(up, dtype=np.float64), centroid)
@@ -362,9 +436,17 @@ def register_rest_segments(track: np.ndarray, kept: list[int], model_object: np.
                 D = invert(track[t]) @ upright
                 C_world = upright @ invert(track[t])
                 res.tilt_removed_deg = float(np.degrees(tilt))
+        if sym.axis is not None:
+            D, C_world = sym.turn_by_colour(track[t], D, C_world, target, res, trusted=not unregistered)
+            sym.remember(track[t], track[t] @ D)
         keys.append((seg[0], seg[-1], D.copy()))
         results.append(res)
-    return RestRegistration(apply_corrections(track, keys), results)
+    out = apply_corrections(track, keys)
+    if sym.axis is not None and len(segments) > 1:
+        resting = {t for seg in segments for t in seg}
+        moving = [t for t in kept if segments[0][-1] < t and t not in resting]
+        sym.moving_turned = sym.turn_moving_frames(out, moving, view_of, p.view_min_share)
+    return RestRegistration(out, results, sym.summary())
 
 
 def apply_corrections(track: np.ndarray, keys: list[tuple[int, int, np.ndarray]]) -> np.ndarray:
