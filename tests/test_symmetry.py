@@ -110,11 +110,14 @@ def test_the_turn_of_a_textured_can_about_its_axis_comes_from_its_colour(true_de
     assert corr > 0.9 and count > 500
 
 
-def test_a_cans_rests_and_pushes_take_their_turns_from_its_colour_where_the_chain_undershot():
+@pytest.mark.parametrize("first_rest_frames", [10, 1])
+def test_a_cans_rests_and_pushes_take_their_turns_from_its_colour_where_the_chain_undershot(first_rest_frames):
     """A textured can rests (frames 0-9), is pushed and turned 35 deg (10-14), rests (15-24), is
     turned 30 deg more (25-29) and rests again (30-39); the chained track undershot the turns
     (by 15 and 25 deg). ICP cannot see the turn about the can's axis; the rest registration
-    measures it from the colour, at the rests and in the pushes' frames."""
+    measures it from the colour, at the rests and in the pushes' frames. With one frame kept of
+    the first rest (too short for a segment), that frame is the reference and the first push's
+    turn is measured too."""
     from stages.geometry.registration import visible_in_depth
     from stages.tracking.rest_registration import RestRegistrationParams, RestView, register_rest_segments
 
@@ -158,17 +161,67 @@ def test_a_cans_rests_and_pushes_take_their_turns_from_its_colour_where_the_chai
     def errors(out):
         return np.array([np.degrees(rotation_angle(out[t][:3, :3] @ truth[t][:3, :3].T)) for t in range(len(truth))])
 
-    model = transform_points(invert(truth[0]), view_of([0], 0.3).points)
-    result = register_rest_segments(track, list(range(len(truth))), model, view_of,
-                                    RestRegistrationParams(min_points=200), up=UP)
+    first = 10 - first_rest_frames
+    kept = list(range(first, len(truth)))
+    model = transform_points(invert(truth[first]), view_of([first], 0.3).points)
+    result = register_rest_segments(track, kept, model, view_of, RestRegistrationParams(min_points=200), up=UP,
+                                    first_frame=first)
     assert result.symmetry["symmetric"] and result.symmetry["axis_share"] > 0.95
     assert result.symmetry["moving_frames_turned"] == 10
-    err = errors(result.track)
+    err = errors(result.track)[first:]
     assert err.max() < 1.5, err.round(1)
     for t in (15, 30):
         assert np.linalg.norm(result.track[t][:3, 3] - truth[t][:3, 3]) < 0.004
     # without the colour the turns stay as the chain carried them
     off = RestRegistrationParams(min_points=200)
     off.symmetry.enabled = False
-    plain = errors(register_rest_segments(track, list(range(len(truth))), model, view_of, off, up=UP).track)
+    plain = errors(register_rest_segments(track, kept, model, view_of, off, up=UP, first_frame=first).track)
     assert plain[30:].min() > 10 and plain[10:15].max() > 5
+
+
+def test_a_rolled_balls_rest_takes_its_roll_from_its_colour():
+    """A textured ball rolls 30 deg about a horizontal axis between two rests; the chained track
+    rolled it 12 deg. Depth sees no rotation of a sphere at all: the registration finds it a
+    sphere and measures the whole rotation from the colour."""
+    from stages.geometry.registration import visible_in_depth
+    from stages.tracking.rest_registration import RestRegistrationParams, RestView, register_rest_segments
+
+    rng = np.random.default_rng(3)
+    r = 0.045
+    dirs = rng.normal(size=(300_000, 3))
+    dense = r * dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
+    waves = rng.normal(size=(3, 3, 3)) * 40.0
+
+    def paint(points):
+        return np.clip(np.stack([0.5 + 0.2 * np.sin(points @ waves[i]).sum(1) / 3 for i in range(3)], 1), 0, 1)
+
+    colours = paint(dense)
+    camera = PinholeCamera(np.array([[525.0, 0, 160], [0, 525.0, 120], [0, 0, 1]]), 320, 240)
+    T_wc = look_at(np.array([0.6, -0.35, 0.4]), np.array([0.6, 0.0, r]))
+    T_cw = invert(T_wc)
+    x_axis = np.array([1.0, 0.0, 0.0])
+
+    def rolled(deg):
+        return make_transform(rotvec_to_matrix(x_axis * np.radians(deg)), np.array([0.6, r * np.radians(deg), r]))
+
+    truth = [rolled(0.0)] * 10 + [rolled(30.0)] * 10
+    track = np.array([rolled(0.0)] * 10 + [rolled(12.0)] * 10)
+    views = {}
+
+    def view_of(frames, min_share):
+        k = frames[0] // 10
+        if k not in views:
+            image, depth = splat(camera, transform_points(T_cw @ truth[10 * k], dense), colours)
+            views[k] = RestView(
+                transform_points(T_wc, camera.backproject(depth)[0]),
+                lambda p, tol, d=depth: visible_in_depth(camera, transform_points(T_cw, p), d, tol),
+                lambda p, im=image: colours_at(camera, transform_points(T_cw, p), im))
+        return views[k]
+
+    model = transform_points(invert(truth[0]), view_of([0], 0.3).points)
+    result = register_rest_segments(track, list(range(20)), model, view_of, RestRegistrationParams(min_points=200),
+                                    up=UP, first_frame=0)
+    assert result.symmetry["symmetric"] and result.symmetry["spherical"]
+    err = np.degrees(rotation_angle(result.track[10][:3, :3] @ truth[10][:3, :3].T))
+    assert err < 2.0, (err, result.segments[0].as_dict())
+    assert np.linalg.norm(result.track[10][:3, 3] - truth[10][:3, 3]) < 0.004

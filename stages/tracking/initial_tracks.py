@@ -263,7 +263,7 @@ def register_rests(obs: Observations, obj: int, track: np.ndarray, kept: list[in
         return obs.rest_view(frames, min_share, sym.colour_frames, sym.colour_blur_px)
 
     result = register_rest_segments(track, kept, transform_points(np.linalg.inv(track[first]), model_w),
-                                    view_of, p.rest_registration, up=obs.normal)
+                                    view_of, p.rest_registration, up=obs.normal, first_frame=first)
     log.info("object %s: rest segments %s; symmetry %s", obj, ", ".join(
         f"{r.first}-{r.last} {r.outcome} ({r.rotation_deg:.1f} deg)" for r in result.segments) or "none",
         result.symmetry)

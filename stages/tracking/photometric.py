@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from stages.geometry.transforms import transform_points
+from stages.geometry.transforms import rotation_angle, transform_points
 from stages.tracking.symmetry import RevolutionAxis, turn_about_axis
 
 
@@ -85,6 +85,23 @@ def best_twist(model: ColouredPoints, T_world_object: np.ndarray, axis: Revoluti
     return float(np.radians(a)), float(score), int(count)
 
 
+def best_turn(model: ColouredPoints, T_world_object: np.ndarray, axes: list[RevolutionAxis], visible, colour_of,
+              range_deg: float, step_deg: float, tolerance_m: float, min_points: int) -> tuple[np.ndarray, float, int]:
+    """``best_twist`` about each of ``axes`` in turn (object frame), each from the pose the
+    previous one left; with more than one axis (a sphere's three), a second round within two
+    coarse steps. Returns (the object-frame turn M (4, 4): the pose is ``T_world_object @ M``,
+    the last correlation, its point count)."""
+    M, corr, count = np.eye(4), -1.0, 0
+    rounds = [range_deg] if len(axes) == 1 else [range_deg, 2 * step_deg]
+    for reach in rounds:
+        for axis in axes:
+            angle, corr, count = best_twist(model, T_world_object @ M, axis, visible, colour_of, reach, step_deg,
+                                            tolerance_m, min_points)
+            if corr >= 0:
+                M = M @ turn_in_object(axis, angle)
+    return M, corr, count
+
+
 def turn_in_object(axis: RevolutionAxis, angle: float) -> np.ndarray:
     """Object-frame transform (4, 4) turning by ``angle`` (rad) about ``axis``."""
     from stages.geometry.transforms import rotvec_to_matrix
@@ -106,6 +123,8 @@ class SymmetricRests:
     q: object
     share: float | None = None
     coloured: ColouredPoints | None = None
+    # the axes whose turns the colour measures: ``axis`` alone, or a sphere's three through its centre
+    axes: list[RevolutionAxis] = field(default_factory=list)
     # the last segment's correction of the carried track: its world rotation (3, 3), applied
     # about the axis, and the shift (3,) of the axis point
     turn: np.ndarray = field(default_factory=lambda: np.eye(3))
@@ -132,12 +151,22 @@ class SymmetricRests:
             self.shift = (transform_points(T_seg, self.axis.point[None])[0]
                           - transform_points(T_track, self.axis.point[None])[0])
 
-    def axis_in_world(self, T_world_object: np.ndarray):
-        """(point (3,), unit direction (3,)) of the axis in the world at ``T_world_object``, or None."""
+    @property
+    def spherical(self) -> bool:
+        return len(self.axes) == 3
+
+    def dropper(self, T_world_object: np.ndarray):
+        """What ICP's world correction C (4, 4) loses for an object at ``T_world_object``: its
+        turn about the axis, or for a sphere its whole rotation (a function of C), or None."""
+        from stages.tracking.symmetry import drop_rotation, drop_twist
+
         if self.axis is None:
             return None
-        return (transform_points(T_world_object, self.axis.point[None])[0],
-                T_world_object[:3, :3] @ self.axis.direction)
+        point = transform_points(T_world_object, self.axis.point[None])[0]
+        if self.spherical:
+            return lambda C: drop_rotation(C, point)
+        direction = T_world_object[:3, :3] @ self.axis.direction
+        return lambda C: drop_twist(C, point, direction)
 
     def turn_by_colour(self, T_track: np.ndarray, D: np.ndarray, C_world: np.ndarray, target, res,
                        trusted: bool) -> tuple[np.ndarray, np.ndarray]:
@@ -149,12 +178,12 @@ class SymmetricRests:
         q = self.q
         T_seg = T_track @ D
         visible = target.visible or (lambda pts, tol: np.ones(len(pts), bool))
-        angle, corr, count = best_twist(self.coloured, T_seg, self.axis, visible, target.colour_of,
-                                        q.search_deg, q.search_step_deg, q.tolerance_m * 2, q.min_points)
+        M, corr, count = best_turn(self.coloured, T_seg, self.axes, visible, target.colour_of,
+                                   q.search_deg, q.search_step_deg, q.tolerance_m * 2, q.min_points)
         res.colour_correlation = corr
         if corr >= q.min_correlation and count >= q.min_points:
-            res.twist_deg = float(np.degrees(angle))
-            T_seg = T_seg @ turn_in_object(self.axis, angle)
+            res.twist_deg = float(np.degrees(rotation_angle(M[:3, :3])))
+            T_seg = T_seg @ M
             D = np.linalg.inv(T_track) @ T_seg
             C_world = T_seg @ np.linalg.inv(T_track)
             trusted = True
@@ -175,16 +204,16 @@ class SymmetricRests:
         for t in moving:
             view = view_of([t], min_share)
             visible = view.visible or (lambda pts, tol: np.ones(len(pts), bool))
-            angle, corr, count = best_twist(self.coloured, track[t], self.axis, visible, view.colour_of,
-                                            q.moving_search_deg, q.search_step_deg, q.tolerance_m * 2, q.min_points)
+            M, corr, count = best_turn(self.coloured, track[t], self.axes, visible, view.colour_of,
+                                       q.moving_search_deg, q.search_step_deg, q.tolerance_m * 2, q.min_points)
             if corr >= q.min_correlation and count >= q.min_points:
-                track[t] = track[t] @ turn_in_object(self.axis, angle)
+                track[t] = track[t] @ M
                 turned += 1
         return turned
 
     def summary(self) -> dict:
         """What the symmetry test found, for the stage's metrics."""
-        out = {"symmetric": self.axis is not None}
+        out = {"symmetric": self.axis is not None, "spherical": self.spherical}
         if self.share is not None:
             out["axis_share"] = round(float(self.share), 3)
         if self.coloured is not None:

@@ -47,7 +47,7 @@ from stages.geometry.registration import icp, translation_constraint, voxel_merg
 from stages.geometry.transforms import (invert, matrix_to_quat, matrix_to_rotvec, quat_to_matrix, rotation_angle,
                                         rotvec_to_matrix, transform_points)
 from stages.tracking.photometric import ColouredPoints, SymmetricRests
-from stages.tracking.symmetry import drop_twist, revolution_axis
+from stages.tracking.symmetry import revolution_axis, sphere_axes
 
 
 @dataclass
@@ -330,19 +330,19 @@ def crop_to_model(view: RestView, model_w: np.ndarray, crop_m: float) -> RestVie
 
 
 def register_segment(model_w: np.ndarray, target: RestView, seg: list[int], views: int, up: np.ndarray | None,
-                     p: RestRegistrationParams, axis_w=None) -> tuple[SegmentResult, np.ndarray | None]:
+                     p: RestRegistrationParams, drop=None) -> tuple[SegmentResult, np.ndarray | None]:
     """ICP of one rest segment's predicted model ``model_w`` (N, 3, world) onto its ``target``
     view (``register_rest_view``), checked: (its result, the world correction C (4, 4) where
-    it is trusted, else None). With ``axis_w`` (a symmetry axis: point, unit direction, world)
-    ICP's turn about it is dropped and it starts at the predicted pose only."""
+    it is trusted, else None). With ``drop`` (a symmetric object's ``SymmetricRests.dropper``)
+    ICP's turn that depth cannot see is dropped, and ICP starts at the predicted pose only."""
     res = SegmentResult(seg[0], seg[-1], len(target.points), views=views)
     if len(target.points) < p.min_points:
         res.outcome = "too few points"
         return res, None
     c_w = model_w.mean(axis=0)
-    C, res.fitness, res.yaw_start_deg = register_rest_view(model_w, target, up if axis_w is None else None, p)
-    if axis_w is not None:
-        C = drop_twist(C, *axis_w)
+    C, res.fitness, res.yaw_start_deg = register_rest_view(model_w, target, up if drop is None else None, p)
+    if drop is not None:
+        C = drop(C)
     res.rotation_deg = float(np.degrees(rotation_angle(C[:3, :3])))
     res.shift_m = float(np.linalg.norm(C[:3, :3] @ c_w + C[:3, 3] - c_w))
     if res.fitness < p.min_fitness:
@@ -377,13 +377,14 @@ def symmetric_setup(model: np.ndarray, T_ref: np.ndarray, segments: list[list[in
     if view.colour_of is None:
         return SymmetricRests(None, q, share=axis.share)
     empty = ColouredPoints(np.zeros((0, 3)), np.zeros((0, 3)))
-    return SymmetricRests(axis, q, axis.share,
-                          empty.joined(model, view.colour_of(transform_points(T_ref, model)), q.max_points))
+    axes = sphere_axes(model, axis, q.tolerance_m) or [axis]
+    return SymmetricRests(axes[0], q, axis.share,
+                          empty.joined(model, view.colour_of(transform_points(T_ref, model)), q.max_points), axes)
 
 
 def register_rest_segments(track: np.ndarray, kept: list[int], model_object: np.ndarray,
                            view_of: Callable[[list[int], float], RestView], p: RestRegistrationParams,
-                           up: np.ndarray | None = None) -> RestRegistration:
+                           up: np.ndarray | None = None, first_frame: int | None = None) -> RestRegistration:
     """Register every rest segment after the first one of ``track`` (n, 4, 4, T_world_object).
 
     model_object (N, 3): the object's points in its own frame, seen at the first segment's
@@ -394,6 +395,10 @@ def register_rest_segments(track: np.ndarray, kept: list[int], model_object: np.
     the last ICP radius of the given one, when there are at least ``p.min_points``).
     up (3,): the table's unit normal in the world, for the turned ICP starts and the upright
     fallback (None: the carried start only, no fallback).
+    first_frame: the frame at whose pose ``model_object`` was seen (the object's first masked
+    frame). For a symmetric object whose first rest segment comes after a push, that frame is
+    the reference and the first segment is registered too: the chain's turn in the first push
+    is no better than in the others.
     """
     from scipy.spatial import cKDTree  # here, not at the top: every `poke` command imports this module
 
@@ -413,6 +418,13 @@ def register_rest_segments(track: np.ndarray, kept: list[int], model_object: np.
     keys = [(segments[0][0], segments[0][-1], np.eye(4))] if segments else []
     T_ref = track[segments[0][0]] if segments else np.eye(4)
     sym = symmetric_setup(model, T_ref, segments, view_of, up, p)
+    if (sym.axis is not None and first_frame is not None and segments
+            and not np.array_equal(track[first_frame], track[segments[0][0]])):
+        segments = [[first_frame], *segments]
+        model = first_rest_model(np.asarray(model_object, dtype=np.float64), track, segments, view_of, p)
+        T_ref = track[first_frame]
+        keys = [(first_frame, first_frame, np.eye(4))]
+        sym = symmetric_setup(model, T_ref, segments, view_of, up, p)
     results = []
     for seg in segments[1:]:
         # the track is constant over a rest segment: one predicted model for all its frames
@@ -421,7 +433,7 @@ def register_rest_segments(track: np.ndarray, kept: list[int], model_object: np.
         model_w = transform_points(guess, model)
         frames = evenly_spaced(seg, p.view_frames)
         target = crop_to_model(view_of(frames, p.view_min_share), model_w, p.crop_m)
-        res, C = register_segment(model_w, target, seg, len(frames), up, p, sym.axis_in_world(guess))
+        res, C = register_segment(model_w, target, seg, len(frames), up, p, sym.dropper(guess))
         if C is not None:
             D = invert(track[t]) @ C @ guess
             C_world = C @ C_world

@@ -129,3 +129,36 @@ def drop_twist(C: np.ndarray, point_w: np.ndarray, direction_w: np.ndarray) -> n
         out[:3, :3] = C[:3, :3]
     out[:3, 3] = C[:3, :3] @ point_w + C[:3, 3] - out[:3, :3] @ point_w
     return out
+
+
+def sphere_fit(points: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """Least-squares sphere through ``points`` (N, 3): (centre (3,), radius, RMS of the
+    points' distances from it, m); |p|^2 = 2 c.p + k is linear in c and k."""
+    p = np.asarray(points, dtype=np.float64)
+    A = np.c_[2 * p, np.ones(len(p))]
+    sol = np.linalg.lstsq(A, (p * p).sum(axis=1), rcond=None)[0]
+    c = sol[:3]
+    r = float(np.sqrt(max(sol[3] + c @ c, 0.0)))
+    return c, r, float(np.sqrt(np.mean((np.linalg.norm(p - c, axis=1) - r) ** 2)))
+
+
+def sphere_axes(points: np.ndarray, axis: RevolutionAxis, tolerance_m: float) -> list[RevolutionAxis] | None:
+    """Where ``points`` (N, 3), already a surface of revolution about ``axis``, are a sphere
+    (fitted within ``tolerance_m`` RMS, its centre within that of the axis): three orthogonal
+    axes through its centre, the vertical one first, about each of which depth sees no turn;
+    else None."""
+    c, r, rms = sphere_fit(points)
+    off = (c - axis.point) - axis.direction * float((c - axis.point) @ axis.direction)
+    if not (rms <= tolerance_m and np.linalg.norm(off) <= max(tolerance_m, 0.1 * r)):
+        return None
+    B = _basis(axis.direction)
+    return [RevolutionAxis(c, B[2].copy(), axis.share), RevolutionAxis(c, B[0].copy(), axis.share),
+            RevolutionAxis(c, B[1].copy(), axis.share)]
+
+
+def drop_rotation(C: np.ndarray, point_w: np.ndarray) -> np.ndarray:
+    """The world-frame correction ``C`` (4, 4) without its rotation: a shift moving ``point_w``
+    (3,) where ``C`` moves it (a sphere's centre)."""
+    out = np.eye(4)
+    out[:3, 3] = C[:3, :3] @ point_w + C[:3, 3] - point_w
+    return out
