@@ -64,7 +64,7 @@ class SymmetryParams:
     min_share: float = share(0.95)
     search_deg: float = positive(60.0)  # the colour search's range about the carried turn, either way
     search_step_deg: float = positive(2.0)  # its coarse grid; the fine grid is a tenth of it
-    min_correlation: float = share(0.4)  # a weaker colour agreement keeps the carried turn
+    min_correlation: float = share(0.75)  # a weaker colour agreement keeps the carried turn
     min_points: int = positive(200)  # fewer coloured points seen: the carried turn is kept
     max_points: int = positive(6000)  # coloured points kept of the object (thinned evenly)
     # each moving frame between two rests is turned too, by its own colour, within this of its
