@@ -8,7 +8,10 @@ A distributed executor (Ray) implements the same interface.
 from __future__ import annotations
 
 import multiprocessing
+import os
 import sys
+import threading
+import time
 from abc import ABC, abstractmethod
 from concurrent.futures import Future, ProcessPoolExecutor
 
@@ -41,10 +44,21 @@ class InlineExecutor(Executor):
         return future
 
 
+def _exit_with_parent(parent: int, period_s: float) -> None:
+    """End this worker once its driver ``parent`` is gone (killed, even by SIGKILL, which no
+    handler sees): an orphan would go on computing a stage nobody waits for. What it leaves in
+    the store's ``_tmp`` is an interrupted run's debris, which the next run clears."""
+    while os.getppid() == parent:
+        time.sleep(period_s)
+    os._exit(1)
+
+
 def _init_worker(paths: list[str]) -> None:
     for p in reversed(paths):
         if p not in sys.path:
             sys.path.insert(0, p)
+    threading.Thread(target=_exit_with_parent, args=(os.getppid(), 0.5), daemon=True,
+                     name="exit-with-parent").start()
 
 
 class LocalProcessExecutor(Executor):

@@ -153,3 +153,39 @@ def test_corrupted_version_is_quarantined_and_recomputed(toy):
     assert toy.runs() == ["double"]
     assert list((toy.store / "double" / "_corrupt").iterdir())
     assert (toy.store / "double" / v / "scaled" / "values.txt").read_text() != "tampered"
+
+
+def _children(pid: int) -> list[int]:
+    """The process ids whose parent is ``pid`` (from /proc)."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="reads /proc")
+def test_a_worker_ends_when_its_driver_is_killed(toy):
+    """`-j 2` runs the stage in a worker process; SIGKILL of the driver alone (no handler runs)
+    must not leave the worker computing, nor let it commit a version later."""
+    toy.poke("run", "source")
+    proc = toy.spawn("run", "slow", "-j", "2", "-s", "slow.sleep_s=20")
+    assert _wait_for(lambda: _partial_written(toy)), "the slow stage never started"
+    workers = _children(proc.pid)
+    assert workers, "no worker process"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait(timeout=10)
+    assert _wait_for(lambda: not any(_alive(w) for w in workers), timeout=10), "a worker outlived its driver"
+    assert toy.versions("slow") == []
