@@ -123,8 +123,7 @@ class Observations:
     def above_table(self, points_w: np.ndarray) -> np.ndarray:
         return points_w[points_w @ self.normal + self.offset > self.table_clearance_m]
 
-    def rest_view(self, frames: list[int], min_share: float, colour_frames: int = 5,
-                  colour_blur_px: float = 1.0) -> RestView:
+    def rest_view(self, frames: list[int], min_share: float, colour_frames: int, colour_blur_px: float) -> RestView:
         """What the camera shows over ``frames`` of a rest: their depth averaged per pixel
         without the robot's pixels (where at least ``min_share`` of them measured it); its
         world points off the table, a visibility test, and the colour of ``colour_frames`` of
@@ -258,9 +257,13 @@ def register_rests(obs: Observations, obj: int, track: np.ndarray, kept: list[in
         seen = obs.label_of[t_model] == obj + 1
         model_w = obs.above_table(obs.masked_points(t_model, seen & ~obs.robot_mask(t_model)))
     sym = p.rest_registration.symmetry
+    last: dict = {}  # the last view: the first rest's is asked for again by the symmetry test
 
     def view_of(frames: list[int], min_share: float) -> RestView:
-        return obs.rest_view(frames, min_share, sym.colour_frames, sym.colour_blur_px)
+        key = (tuple(frames), min_share)
+        if last.get("key") != key:
+            last.update(key=key, view=obs.rest_view(frames, min_share, sym.colour_frames, sym.colour_blur_px))
+        return last["view"]
 
     result = register_rest_segments(track, kept, transform_points(np.linalg.inv(track[first]), model_w),
                                     view_of, p.rest_registration, up=obs.normal, first_frame=first)

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from stages.geometry.transforms import rotation_angle, transform_points
-from stages.tracking.symmetry import RevolutionAxis, turn_about_axis
+from stages.tracking.symmetry import RevolutionAxis, turn_about, turn_about_axis
 
 
 @dataclass
@@ -104,12 +104,7 @@ def best_turn(model: ColouredPoints, T_world_object: np.ndarray, axes: list[Revo
 
 def turn_in_object(axis: RevolutionAxis, angle: float) -> np.ndarray:
     """Object-frame transform (4, 4) turning by ``angle`` (rad) about ``axis``."""
-    from stages.geometry.transforms import rotvec_to_matrix
-
-    M = np.eye(4)
-    M[:3, :3] = rotvec_to_matrix(axis.direction * angle)
-    M[:3, 3] = axis.point - M[:3, :3] @ axis.point
-    return M
+    return turn_about(axis.direction, np.degrees(angle), axis.point)
 
 
 @dataclass
@@ -209,6 +204,7 @@ class SymmetricRests:
             if corr >= q.min_correlation and count >= q.min_points:
                 track[t] = track[t] @ M
                 turned += 1
+        self.moving_turned = turned
         return turned
 
     def summary(self) -> dict:

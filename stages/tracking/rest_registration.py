@@ -47,7 +47,7 @@ from stages.geometry.registration import icp, translation_constraint, voxel_merg
 from stages.geometry.transforms import (invert, matrix_to_quat, matrix_to_rotvec, quat_to_matrix, rotation_angle,
                                         rotvec_to_matrix, transform_points)
 from stages.tracking.photometric import ColouredPoints, SymmetricRests
-from stages.tracking.symmetry import revolution_axis, sphere_axes
+from stages.tracking.symmetry import revolution_axis, sphere_axes, turn_about
 
 
 @dataclass
@@ -274,14 +274,6 @@ def fit_rest_view(model_w: np.ndarray, view: RestView, start: np.ndarray,
     return C, fitness, used
 
 
-def turn_about(axis: np.ndarray, degrees: float, point: np.ndarray) -> np.ndarray:
-    """World transform (4, 4) turning by ``degrees`` about the unit ``axis`` (3,) through ``point`` (3,)."""
-    S = np.eye(4)
-    S[:3, :3] = rotvec_to_matrix(np.asarray(axis, dtype=np.float64) * np.radians(degrees))
-    S[:3, 3] = point - S[:3, :3] @ point
-    return S
-
-
 def register_rest_view(model_w: np.ndarray, view: RestView, up: np.ndarray | None,
                        p: RestRegistrationParams) -> tuple[np.ndarray, float, float]:
     """``fit_rest_view`` from the predicted pose and from it turned by each of
@@ -457,7 +449,7 @@ def register_rest_segments(track: np.ndarray, kept: list[int], model_object: np.
     if sym.axis is not None and len(segments) > 1:
         resting = {t for seg in segments for t in seg}
         moving = [t for t in kept if segments[0][-1] < t and t not in resting]
-        sym.moving_turned = sym.turn_moving_frames(out, moving, view_of, p.view_min_share)
+        sym.turn_moving_frames(out, moving, view_of, p.view_min_share)
     return RestRegistration(out, results, sym.summary())
 
 

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stages.geometry.transforms import matrix_to_quat, quat_to_matrix, rotvec_to_matrix
+from stages.geometry.transforms import matrix_to_quat, quat_to_matrix, rotvec_to_matrix, transform_points
 
 
 @dataclass(frozen=True)
@@ -40,10 +40,17 @@ def _basis(up: np.ndarray) -> np.ndarray:
     return np.stack([e1, np.cross(u, e1), u])
 
 
+def turn_about(axis: np.ndarray, degrees: float, point: np.ndarray) -> np.ndarray:
+    """World transform (4, 4) turning by ``degrees`` about the unit ``axis`` (3,) through ``point`` (3,)."""
+    S = np.eye(4)
+    S[:3, :3] = rotvec_to_matrix(np.asarray(axis, dtype=np.float64) * np.radians(degrees))
+    S[:3, 3] = point - S[:3, :3] @ point
+    return S
+
+
 def turn_about_axis(points: np.ndarray, point: np.ndarray, direction: np.ndarray, angle: float) -> np.ndarray:
     """``points`` (N, 3) turned by ``angle`` (rad) about the axis through ``point`` along unit ``direction``."""
-    R = rotvec_to_matrix(np.asarray(direction, dtype=np.float64) * angle)
-    return (np.asarray(points) - point) @ R.T + point
+    return transform_points(turn_about(direction, np.degrees(angle), point), points)
 
 
 def kept_share(tree, points: np.ndarray, point: np.ndarray, direction: np.ndarray, angles_rad, tolerance_m: float):
