@@ -227,7 +227,7 @@ def test_initial_masks_and_poses_are_scored_against_ground_truth(tiny_store):
     assert box["mask_iou"] > 0.5
     assert box["trans_mean_cm"] < 2.0 and box["rot_mean_deg"] < 15.0
     segments = _show(tiny_store, "pose_init")["metrics"]["objects"]["0"]["rest_segments"]
-    outcomes = {"registered", "rotation only", "too few points", "poor fit", "too large"}
+    outcomes = {"registered", "rotation only", "turned", "too few points", "poor fit", "too large"}
     assert segments and {s["outcome"] for s in segments} <= outcomes
     assert all(s["frames"][0] <= s["frames"][1] for s in segments)
     poses = Path(_show(tiny_store, "pose_init")["path"]) / "poses"

@@ -10,8 +10,9 @@ import pytest
 import trimesh
 
 from stages.geometry.transforms import make_transform, rotation_about_z, rotation_angle, transform_points
-from stages.tracking.rest_registration import (RestRegistrationParams, RestView, apply_corrections, evenly_spaced,
-                                               mean_depth, register_rest_segments, rest_segments)
+from stages.tracking.rest_registration import (RestRegistrationParams, apply_corrections, min_target_points,
+                                               register_rest_segments, rest_segments)
+from stages.tracking.rest_views import RestView, evenly_spaced, mean_depth
 
 
 def l_block_points(count: int = 4000, seed: int = 0) -> np.ndarray:
@@ -88,9 +89,31 @@ def test_settings_that_cannot_register_are_refused_by_name(scene):
 def test_too_few_points_leave_the_track_as_it_was(scene):
     model, truth, track, view_of = scene
     result = register_rest_segments(track, list(range(40)), model, view_of,
-                                    RestRegistrationParams(min_points=10_000))
+                                    RestRegistrationParams(min_points_floor=10_000))
     assert [r.outcome for r in result.segments] == ["too few points"]
     assert np.array_equal(result.track, track)
+
+
+def test_a_small_objects_rest_is_registered_on_its_share_of_the_first_rests_points(scene):
+    model, truth, track, view_of = scene
+    small = model[::8]  # 500 points: under min_points (800) in every view, the first rest's too
+    few = {"min_points": 800, "min_points_floor": 150}
+
+    def small_view(frames, min_share):
+        return RestView(view_of(frames, min_share).points[::8])
+
+    result = register_rest_segments(track, list(range(40)), small, small_view, RestRegistrationParams(**few))
+    assert [r.outcome for r in result.segments] == ["registered"] and result.segments[0].target_points < 800
+    assert np.degrees(rotation_angle(result.track[30][:3, :3].T @ truth[30][:3, :3])) < 0.5
+    # a rest showing less than min_points_share of what the first one did stays unregistered
+    result = register_rest_segments(track, list(range(40)), small, small_view,
+                                    RestRegistrationParams(**few, min_points_share=1.5))
+    assert [r.outcome for r in result.segments] == ["too few points"]
+
+
+def test_the_fewest_target_points_follow_the_first_rest_between_floor_and_min_points():
+    p = RestRegistrationParams(min_points=800, min_points_share=0.4, min_points_floor=150)
+    assert [min_target_points(n, p) for n in (100, 1000, 1500, 5000)] == [150, 400, 600, 800]
 
 
 def test_a_shift_the_normals_pin_is_kept(scene):
@@ -159,7 +182,7 @@ def test_an_unregistered_segment_falls_back_on_the_table(scene):
         tipped[t] = tilted_about_x(track[t], 5.0 * min((t - 9) / 11, 1.0), centroid)
     up = np.array([0, 0, 1.0])
     result = register_rest_segments(tipped, list(range(40)), model, view_of,
-                                    RestRegistrationParams(min_points=10_000), up=up)
+                                    RestRegistrationParams(min_points_floor=10_000), up=up)
     seg = result.segments[0]
     assert seg.outcome == "too few points" and seg.tilt_removed_deg == pytest.approx(5.0, abs=0.05)
     for t in (20, 30, 39):
@@ -170,8 +193,8 @@ def test_an_unregistered_segment_falls_back_on_the_table(scene):
         assert abs(height - transform_points(truth[t], centroid[None])[0][2]) < 1e-9
     assert np.abs(result.track[5] - tipped[5]).max() < 1e-12  # the first segment is the reference
     # without a table normal, or beyond max_tilt_deg (a topple), the pose is left as it was
-    for kwargs, params in (({}, RestRegistrationParams(min_points=10_000)),
-                           ({"up": up}, RestRegistrationParams(min_points=10_000, max_tilt_deg=4.0))):
+    for kwargs, params in (({}, RestRegistrationParams(min_points_floor=10_000)),
+                           ({"up": up}, RestRegistrationParams(min_points_floor=10_000, max_tilt_deg=4.0))):
         result = register_rest_segments(tipped, list(range(40)), model, view_of, params, **kwargs)
         assert np.array_equal(result.track, tipped) and result.segments[0].tilt_removed_deg == 0.0
 

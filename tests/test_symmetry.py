@@ -119,7 +119,8 @@ def test_a_cans_rests_and_pushes_take_their_turns_from_its_colour_where_the_chai
     the first rest (too short for a segment), that frame is the reference and the first push's
     turn is measured too."""
     from stages.geometry.registration import visible_in_depth
-    from stages.tracking.rest_registration import RestRegistrationParams, RestView, register_rest_segments
+    from stages.tracking.rest_registration import RestRegistrationParams, register_rest_segments
+    from stages.tracking.rest_views import RestView
 
     rng = np.random.default_rng(2)
     phases = rng.uniform(0, 2 * np.pi, 6)
@@ -184,7 +185,8 @@ def test_a_rolled_balls_rest_takes_its_roll_from_its_colour():
     rolled it 12 deg. Depth sees no rotation of a sphere at all: the registration finds it a
     sphere and measures the whole rotation from the colour."""
     from stages.geometry.registration import visible_in_depth
-    from stages.tracking.rest_registration import RestRegistrationParams, RestView, register_rest_segments
+    from stages.tracking.rest_registration import RestRegistrationParams, register_rest_segments
+    from stages.tracking.rest_views import RestView
 
     rng = np.random.default_rng(3)
     r = 0.045

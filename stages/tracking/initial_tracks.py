@@ -31,7 +31,8 @@ from typing import Any, Callable, Iterable
 import numpy as np
 
 from pipeline.params import non_negative, positive
-from stages.tracking.rest_registration import RestRegistrationParams, RestView
+from stages.tracking.rest_registration import RestRegistrationParams
+from stages.tracking.rest_views import RestView
 
 
 @dataclass
@@ -131,7 +132,7 @@ class Observations:
         from stages.geometry.registration import visible_in_depth
         from stages.geometry.transforms import transform_points
         from stages.tracking.photometric import colours_at, mean_colour_image
-        from stages.tracking.rest_registration import evenly_spaced, mean_depth
+        from stages.tracking.rest_views import evenly_spaced, mean_depth
 
         d = mean_depth(np.stack([self.depth_of(t) for t in frames]), np.stack([self.robot_mask(t) for t in frames]),
                        min_share)

@@ -47,7 +47,9 @@ from stages.geometry.registration import icp, translation_constraint, voxel_merg
 from stages.geometry.transforms import (invert, matrix_to_quat, matrix_to_rotvec, quat_to_matrix, rotation_angle,
                                         rotvec_to_matrix, transform_points)
 from stages.tracking.photometric import ColouredPoints, SymmetricRests
+from stages.tracking.rest_views import RestView, evenly_spaced
 from stages.tracking.symmetry import revolution_axis, sphere_axes, turn_about
+from stages.tracking.wide_turns import WideTurnParams, turn_segment
 
 
 @dataclass
@@ -80,7 +82,12 @@ class RestRegistrationParams:
     enabled: bool = True
     min_frames: int = positive(5)  # kept frames at one pose that make a rest segment
     crop_m: float = positive(0.015)  # scene points this close to the predicted model are the target
-    min_points: int = non_negative(800)  # fewer target points: the segment keeps its correction from before
+    # fewer target points than min_points, and than min_points_share of what the first rest
+    # showed of the object (a small object's whole view may be below min_points; never below
+    # min_points_floor): the segment keeps its correction from before
+    min_points: int = non_negative(800)
+    min_points_share: float = share(0.6)
+    min_points_floor: int = non_negative(150)
     # ICP's correspondence radii, coarse to fine; the inlier share at the last one is the fit
     icp_radii_m: tuple[float, ...] = positive((0.01, 0.005, 0.0025))
     # ICP inlier share (of the visible model, at the last radius) below which the result is dropped
@@ -110,44 +117,7 @@ class RestRegistrationParams:
     upright_fallback: bool = True  # an unregistered segment keeps its support face on the table
     max_tilt_deg: float = non_negative(20.0)  # a carried tilt above this may be a topple: no fallback
     symmetry: SymmetryParams = field(default_factory=SymmetryParams)
-
-
-@dataclass
-class RestView:
-    """What the camera shows while an object rests: ``points`` (M, 3), world points that may be
-    the object (table and robot removed), and ``visible(points_w, tolerance_m)`` -> (N,) bool,
-    which world points (N, 3) its depth image would show (None: every point counts as seen), and
-    ``colour_of``, the colour it shows at world points."""
-
-    points: np.ndarray
-    visible: Callable[[np.ndarray, float], np.ndarray] | None = None
-    # colour_of(points_w) -> (N, 3) in [0, 1], NaN where the view has no colour (None: no colour)
-    colour_of: Callable[[np.ndarray], np.ndarray] | None = None
-
-
-def mean_depth(depths: np.ndarray, hidden: np.ndarray | None = None, min_share: float = 0.5) -> np.ndarray:
-    """Per-pixel mean (H, W) of depth images ``depths`` (F, H, W) metres (NaN or 0: no
-    measurement), leaving out the pixels ``hidden`` (F, H, W) bool (the robot's); NaN where
-    fewer than ``min_share`` of the F frames measured the pixel. A static scene's independent
-    per-frame noise falls with the square root of the frames averaged."""
-    d = np.asarray(depths, dtype=np.float64).copy()
-    d[~np.isfinite(d) | (d <= 0)] = np.nan
-    if hidden is not None:
-        d[np.asarray(hidden, dtype=bool)] = np.nan
-    count = np.isfinite(d).sum(axis=0)
-    total = np.nansum(d, axis=0)
-    out = np.full(d.shape[1:], np.nan)
-    enough = count >= max(1, int(np.ceil(min_share * len(d))))
-    out[enough] = total[enough] / count[enough]
-    return out
-
-
-def evenly_spaced(frames: list[int], count: int) -> list[int]:
-    """Up to ``count`` of ``frames``, evenly spaced, first and last included (1: the middle one)."""
-    if count <= 1:
-        return [frames[len(frames) // 2]]
-    picks = np.linspace(0, len(frames) - 1, min(count, len(frames))).round().astype(int)
-    return [frames[i] for i in dict.fromkeys(picks.tolist())]
+    wide_turns: WideTurnParams = field(default_factory=WideTurnParams)  # stages.tracking.wide_turns
 
 
 @dataclass
@@ -158,10 +128,13 @@ class SegmentResult:
     first: int
     last: int
     target_points: int
+    min_points: int = 0  # fewer target points than this: "too few points"
     fitness: float = 0.0
     rotation_deg: float = 0.0
     shift_m: float = 0.0
-    outcome: str = "registered"  # registered | slide removed | rotation only | too few points | poor fit | too large
+    # registered | slide removed | rotation only | turned (stages.tracking.wide_turns) | too few
+    # points | poor fit | too large
+    outcome: str = "registered"
     views: int = 0  # frames whose depth was averaged into its view
     yaw_start_deg: float = 0.0  # the start (turn about the table normal) ICP's kept fit began at
     tilt_removed_deg: float = 0.0  # the upright fallback's correction (0: not applied)
@@ -170,7 +143,7 @@ class SegmentResult:
 
     def as_dict(self) -> dict:
         out = {"frames": [self.first, self.last], "views": self.views, "yaw_start_deg": self.yaw_start_deg,
-                "target_points": self.target_points,
+                "target_points": self.target_points, "min_points": self.min_points,
                 "fitness": round(self.fitness, 3), "rotation_deg": round(self.rotation_deg, 2),
                 "shift_cm": round(self.shift_m * 100, 2), "outcome": self.outcome,
                 "tilt_removed_deg": round(self.tilt_removed_deg, 2)}
@@ -321,14 +294,24 @@ def crop_to_model(view: RestView, model_w: np.ndarray, crop_m: float) -> RestVie
     return RestView(points[near], view.visible, view.colour_of)
 
 
+def min_target_points(first_view_points: int, p: RestRegistrationParams) -> int:
+    """Fewest target points a rest segment is registered on: ``p.min_points``, or for an object
+    of which the first rest's view showed ``first_view_points`` (its target there) too few for
+    that, ``p.min_points_share`` of them, never below ``p.min_points_floor``."""
+    return int(max(p.min_points_floor, min(p.min_points, np.ceil(p.min_points_share * first_view_points))))
+
+
 def register_segment(model_w: np.ndarray, target: RestView, seg: list[int], views: int, up: np.ndarray | None,
-                     p: RestRegistrationParams, drop=None) -> tuple[SegmentResult, np.ndarray | None]:
+                     p: RestRegistrationParams, drop=None, min_points: int | None = None
+                     ) -> tuple[SegmentResult, np.ndarray | None]:
     """ICP of one rest segment's predicted model ``model_w`` (N, 3, world) onto its ``target``
     view (``register_rest_view``), checked: (its result, the world correction C (4, 4) where
     it is trusted, else None). With ``drop`` (a symmetric object's ``SymmetricRests.dropper``)
-    ICP's turn that depth cannot see is dropped, and ICP starts at the predicted pose only."""
-    res = SegmentResult(seg[0], seg[-1], len(target.points), views=views)
-    if len(target.points) < p.min_points:
+    ICP's turn that depth cannot see is dropped, and ICP starts at the predicted pose only.
+    ``min_points``: fewer target points leave it unregistered (None: ``p.min_points``)."""
+    res = SegmentResult(seg[0], seg[-1], len(target.points), p.min_points if min_points is None else min_points,
+                        views=views)
+    if len(target.points) < res.min_points:
         res.outcome = "too few points"
         return res, None
     c_w = model_w.mean(axis=0)
@@ -418,14 +401,23 @@ def register_rest_segments(track: np.ndarray, kept: list[int], model_object: np.
         keys = [(first_frame, first_frame, np.eye(4))]
         sym = symmetric_setup(model, T_ref, segments, view_of, up, p)
     results = []
+    fewest, colours = p.min_points, None
+    if segments:
+        first_view = view_of(evenly_spaced(segments[0], p.view_frames), p.view_min_share)
+        fewest = min_target_points(len(crop_to_model(first_view, transform_points(T_ref, model), p.crop_m).points), p)
+        colours = ColouredPoints(model, first_view.colour_of(transform_points(T_ref, model))
+                                 if first_view.colour_of is not None else np.full(model.shape, np.nan))
     for seg in segments[1:]:
         # the track is constant over a rest segment: one predicted model for all its frames
         t = seg[0]
         guess = sym.predict(track[t], C_world)
         model_w = transform_points(guess, model)
         frames = evenly_spaced(seg, p.view_frames)
-        target = crop_to_model(view_of(frames, p.view_min_share), model_w, p.crop_m)
-        res, C = register_segment(model_w, target, seg, len(frames), up, p, sym.dropper(guess))
+        view = view_of(frames, p.view_min_share)
+        target = crop_to_model(view, model_w, p.crop_m)
+        res, C = register_segment(model_w, target, seg, len(frames), up, p, sym.dropper(guess), fewest)
+        if sym.axis is None and up is not None and len(target.points) >= fewest:
+            res, C = turn_segment(res, C, model_w, view, up, guess, colours, p)
         if C is not None:
             D = invert(track[t]) @ C @ guess
             C_world = C @ C_world
@@ -433,7 +425,7 @@ def register_rest_segments(track: np.ndarray, kept: list[int], model_object: np.
             close = cKDTree(registered).query(target.points)[0] < finest
             model = voxel_merge(model, transform_points(invert(track[t] @ D), target.points[close]),
                                 p.model_voxel_m)
-        unregistered = res.outcome not in ("registered", "slide removed", "rotation only")
+        unregistered = res.outcome not in ("registered", "slide removed", "rotation only", "turned")
         if unregistered and p.upright_fallback and up is not None:
             upright, tilt = upright_pose(track[t] @ D, T_ref, np.asarray(up, dtype=np.float64), centroid)
             if np.degrees(tilt) <= p.max_tilt_deg:
