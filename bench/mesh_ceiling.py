@@ -3,14 +3,14 @@ surface, meshed by marching cubes of its exact signed distance at a voxel size, 
 against the ground truth by `stages.evaluation.mesh_metrics.mesh_metrics` (what `evaluate` uses).
 
     .venv/bin/python bench/mesh_ceiling.py [--voxels 0.001 0.002] [--store artifacts]
-                                           [--json bench/out/mesh_ceiling.json]
+                                           [--json bench/out/mesh_ceiling.json] [-c FILE] [-s KEY=VALUE]
 
 A model made of overlapping closed parts (pybullet's VHACD teddy, the default scene's "cat")
 is meshed from the union's signed distance (the smallest over its parts), which is the outer
-surface `mesh_metrics` samples. Objects come from the default config's `poke` version (its
-`gt/` folder). Besides the metrics it prints the share of ground-truth surface samples that
-lie more than 5 mm from the remeshed surface (there should be none: a large share means the
-ground truth's samples include surface that no outer mesh has).
+surface `mesh_metrics` samples. Objects come from the config's `poke` version (its `gt/`
+folder; the default config without -c / -s). Besides the metrics it prints the share of
+ground-truth surface samples that lie more than 5 mm from the remeshed surface (there should
+be none: a large share means the ground truth's samples include surface that no outer mesh has).
 """
 
 from __future__ import annotations
@@ -82,8 +82,8 @@ def main() -> None:
     ap.add_argument("--voxels", type=float, nargs="+", default=[0.001, 0.002])
     ap.add_argument("--store", default="artifacts")
     ap.add_argument("--json", default="bench/out/mesh_ceiling.json")
-    args = ap.parse_args()
-    poke = subprocess.run([*poke_cmd(), "show", "poke", "--path", "--store", args.store], cwd=REPO,
+    args, config_args = ap.parse_known_args()  # the rest (-c FILE, -s KEY=VALUE) picks the scene
+    poke = subprocess.run([*poke_cmd(), "show", "poke", "--path", "--store", args.store, *config_args], cwd=REPO,
                           capture_output=True, text=True, check=True).stdout.strip()
     gt_dir = Path(poke) / "gt"
     gt = json.loads((gt_dir / "gt.json").read_text())

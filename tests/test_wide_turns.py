@@ -59,8 +59,8 @@ def test_a_mug_the_chain_turned_the_wrong_way_is_turned_back_where_its_colour_ag
         t = frames[len(frames) // 2]
         if t not in views:
             scene = np.concatenate([transform_points(truth[t], dense), table])
-            image, depth = splat(camera, transform_points(T_cw, scene), np.concatenate([colours, np.full((len(table), 3),
-                                                                                                         0.3)]))
+            grey = np.full((len(table), 3), 0.3)
+            image, depth = splat(camera, transform_points(T_cw, scene), np.concatenate([colours, grey]))
             points = transform_points(T_wc, camera.backproject(depth)[0])
             views[t] = RestView(points[points[:, 2] > 0.002],  # the table's points removed, as pose_init does
                                 lambda p, tol, d=depth: visible_in_depth(camera, transform_points(T_cw, p), d, tol),
