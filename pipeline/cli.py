@@ -101,7 +101,7 @@ def _parser() -> argparse.ArgumentParser:
     fmt.add_argument("--csv", action="store_true", help="CSV (deltas in their own columns)")
     c.add_argument("-o", "--output", type=Path, help="also write the table to this file")
 
-    d = sub.add_parser("dag", parents=[common], help="the stage graph")
+    d = sub.add_parser("dag", parents=[common, cfg], help="the stage graph (as the config wires it)")
     d.add_argument("--mermaid", action="store_true")
     d.add_argument("--has", metavar="STAGE", help="exit 0 if the DAG has this stage, 1 if not")
 
@@ -146,8 +146,7 @@ def _dispatch(args: argparse.Namespace, command: str) -> int:
 def _scheduler(args, project, store):
     from pipeline.scheduler import Scheduler
 
-    dag = project.dag()
-    config = project.config(dag, args.config, args.set, args.base)
+    dag, config = project.configured(args.config, args.set, args.base)
     return dag, Scheduler(project, dag, config, store)
 
 
@@ -339,7 +338,10 @@ def _cmd_compare(args, project, store, command) -> int:
 
 
 def _cmd_dag(args, project, store, command) -> int:
-    dag = project.dag()
+    from pipeline.producers import redirected
+
+    dag = project.configured(args.config, args.set, args.base)[0]
+    moved = redirected(project.dag(), dag)
     if args.has:
         return 0 if args.has in dag else 1
     if args.mermaid:
@@ -350,7 +352,9 @@ def _cmd_dag(args, project, store, command) -> int:
         return 0
     for name in dag.order:
         s = dag.stages[name]
-        ins = ", ".join(f"{local}={ref}" for local, ref in s.inputs.items()) or "-"
+        was = moved.get(name, {})
+        ins = ", ".join(f"{local}={ref}" + (f" (declared: {was[local][0]})" if local in was else "")
+                        for local, ref in s.inputs.items()) or "-"
         params = ", ".join(s.params) or "-"
         print(f"  {name:<16} inputs: {ins}")
         print(f"  {'':<16} params: {params}   outputs: {', '.join(s.outputs) or '-'}")

@@ -111,8 +111,21 @@ class Project:
     def config(self, dag: Dag, files: Iterable[str | Path] = (), overrides: Iterable[str] = (),
                base: str | Path | None = None) -> ResolvedConfig:
         """The validated config: types, unknown keys and ranges checked (ConfigError names each problem)."""
-        schema = build_schema((s.name, path, cls) for s in dag.stages.values() for path, cls in s.params.items())
+        from pipeline.producers import SECTION, PipelineParams
+
+        declared = [(s.name, path, cls) for s in dag.stages.values() for path, cls in s.params.items()]
+        schema = build_schema([*declared, ("(the engine)", SECTION, PipelineParams)])
         return resolve(self.raw_config(files, overrides, base), schema)
+
+    def configured(self, files: Iterable[str | Path] = (), overrides: Iterable[str] = (),
+                   base: str | Path | None = None) -> tuple[Dag, ResolvedConfig]:
+        """The DAG as the config wires it (``pipeline.producers``: which stage's output an input
+        reads) and the validated config."""
+        from pipeline.producers import SECTION, with_producers
+
+        dag = self.dag()
+        config = self.config(dag, files, overrides, base)
+        return with_producers(dag, config.section(SECTION).producers), config
 
 
 def _declares_stage(source: Path) -> bool:
