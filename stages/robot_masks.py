@@ -12,19 +12,8 @@ stages can tell the arm from an object next to it or in front of it.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
 from pipeline import Stage
-from pipeline.params import non_negative
-from stages.robot.ur5_model import UR5_URDF, PusherParams
-
-
-@dataclass
-class RobotMaskParams:
-    urdf: str = UR5_URDF  # absolute, or relative to example-robot-data's share folder
-    pusher: PusherParams = field(default_factory=PusherParams)  # the tool on tool0
-    base_frame: str = "base_link"  # the /tf_static frame of the URDF's root link
-    dilation_px: int = non_negative(4)  # the silhouette grows by a disc of this radius (0: not at all)
+from stages.robot.arm_masks import RobotMaskParams
 
 
 def run(ctx) -> None:

@@ -131,7 +131,7 @@ def test_a_shift_the_normals_pin_is_kept(scene):
 
 
 def test_a_slide_along_a_flat_face_is_dropped():
-    from stages.tracking.rest_registration import keep_pinned_shift
+    from stages.tracking.rest_icp import keep_pinned_shift
 
     # a 20 x 6 x 5 cm box seen on its top and one long side only: no normal has a component
     # along its length (x), so a shift along x is a slide; one along y (the side's normal) is not
@@ -275,7 +275,7 @@ def rendered_view(mesh: trimesh.Trimesh, T_world_object: np.ndarray):
 
 
 def test_the_fit_counts_only_the_model_points_the_view_shows():
-    from stages.tracking.rest_registration import fit_rest_view
+    from stages.tracking.rest_icp import fit_rest_view
 
     # a roundish object (an ellipsoid with a block on one end) modelled all round, seen from
     # one side: without the visibility test most of the model has no match, and a perfect fit
@@ -304,7 +304,7 @@ def test_a_turned_start_finds_the_basin_the_predicted_pose_misses():
     # to the true pose (from the simulator)
     from stages.geometry.camera import PinholeCamera
     from stages.geometry.registration import one_openmp_thread, visible_in_depth
-    from stages.tracking.rest_registration import fit_rest_view, register_rest_view
+    from stages.tracking.rest_icp import fit_rest_view, register_rest_view
 
     data = np.load(Path(__file__).parent / "data" / "cat_turned_basin.npz")
     depth = data["depth_dmm"].astype(float) / 1e4
@@ -333,7 +333,7 @@ def test_a_diverging_point_to_plane_step_is_redone_point_to_point():
     # C_true = the correction that puts the model at its true pose (from the simulator)
     from stages.geometry.transforms import rotation_angle
     from stages.geometry.registration import icp, one_openmp_thread
-    from stages.tracking.rest_registration import guarded_icp
+    from stages.tracking.rest_icp import guarded_icp
 
     data = np.load(Path(__file__).parent / "data" / "cat_far_side.npz")
     source, target, C_true = data["source"].astype(float), data["target"].astype(float), data["C_true"]

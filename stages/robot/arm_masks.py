@@ -4,6 +4,22 @@ helpers that make them: ``masks/NNNNNN.png`` (255 = arm, dilated) and ``depth/NN
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
+
+from pipeline.params import non_negative
+from stages.robot.ur5_model import UR5_URDF, PusherParams
+
+
+@dataclass
+class RobotMaskParams:
+    """The arm as the recording's stages render it (config key ``robot_masks``; ``calibrate``
+    reads the arm from it too)."""
+
+    urdf: str = UR5_URDF  # absolute, or relative to example-robot-data's share folder
+    pusher: PusherParams = field(default_factory=PusherParams)  # the tool on tool0
+    base_frame: str = "base_link"  # the /tf_static frame of the URDF's root link
+    dilation_px: int = non_negative(4)  # the silhouette grows by a disc of this radius (0: not at all)
+
 
 def dilate_mask(mask, radius_px: int):
     """(H, W) bool ``mask`` grown by a disc of ``radius_px`` pixels."""

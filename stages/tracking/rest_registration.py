@@ -43,12 +43,13 @@ from typing import Callable
 import numpy as np
 
 from pipeline.params import non_negative, param, positive, share
-from stages.geometry.registration import icp, translation_constraint, voxel_merge
+from stages.geometry.registration import voxel_merge
 from stages.geometry.transforms import (invert, matrix_to_quat, matrix_to_rotvec, quat_to_matrix, rotation_angle,
                                         rotvec_to_matrix, transform_points)
 from stages.tracking.photometric import ColouredPoints, SymmetricRests
-from stages.tracking.rest_views import RestView, evenly_spaced
-from stages.tracking.symmetry import revolution_axis, sphere_axes, turn_about
+from stages.tracking.rest_icp import keep_pinned_shift, register_rest_view
+from stages.tracking.rest_views import RestView, crop_to_model, evenly_spaced
+from stages.tracking.symmetry import revolution_axis, sphere_axes
 from stages.tracking.wide_turns import WideTurnParams, turn_segment
 
 
@@ -197,73 +198,6 @@ def upright_pose(T: np.ndarray, T_ref: np.ndarray, up: np.ndarray, centroid: np.
     return out, float(tilt)
 
 
-def guarded_icp(source: np.ndarray, target: np.ndarray, init: np.ndarray, radius_m: float, normal_radius_m: float,
-                max_turn_deg: float) -> tuple[np.ndarray, float]:
-    """Point-to-plane ICP of ``source`` (N, 3) onto ``target`` (M, 3) from ``init`` (4, 4),
-    redone point-to-point where it diverged: ended with no inliers, or turned more than
-    ``max_turn_deg`` from ``init``. Point-to-plane's linearised step can overshoot on a
-    partial view whose normals constrain a turn poorly (an object seen from its far side;
-    ``tests/data/cat_far_side.npz``). Returns (T, fitness at ``radius_m``)."""
-    T, fitness, _ = icp(source, target, init, radius_m, point_to_plane=True, normal_radius=normal_radius_m)
-    turn = np.degrees(rotation_angle(T[:3, :3] @ np.asarray(init)[:3, :3].T))
-    if fitness <= 0.0 or turn > max_turn_deg:
-        T, fitness, _ = icp(source, target, init, radius_m, point_to_plane=False)
-    return T, fitness
-
-
-def keep_pinned_shift(C: np.ndarray, centroid: np.ndarray, registered: np.ndarray, target: np.ndarray,
-                      p: RestRegistrationParams) -> tuple[np.ndarray, int]:
-    """The world-frame correction ``C`` (4, 4) with the shift it gives ``centroid`` (3,) kept
-    only along the directions the fit of ``registered`` (N, 3, the model after C) onto
-    ``target`` (M, 3) pins (``registration.translation_constraint``: eigenvalue at least
-    ``p.slide_ratio`` of the largest). Returns (C, how many of the 3 directions were kept);
-    the rotation, about the centroid, is C's."""
-    lam, vec = translation_constraint(registered, target, p.crop_m / 4, p.normal_radius_m)
-    pinned = lam >= p.slide_ratio * lam.max() if lam.max() > 0 else np.zeros(3, bool)
-    shift = C[:3, :3] @ centroid + C[:3, 3] - centroid
-    kept = vec[:, pinned] @ (vec[:, pinned].T @ shift)
-    out = C.copy()
-    out[:3, 3] = centroid + kept - C[:3, :3] @ centroid
-    return out, int(pinned.sum())
-
-
-def fit_rest_view(model_w: np.ndarray, view: RestView, start: np.ndarray,
-                  p: RestRegistrationParams) -> tuple[np.ndarray, float, int]:
-    """ICP of the model ``model_w`` (N, 3, world, at the predicted pose) onto ``view.points``
-    (the target, M, 3) from the world-frame correction ``start`` (4, 4), through
-    ``p.icp_radii_m``; each round uses only the model points the view would show at the
-    current estimate (when there are enough of them and ``p.visible_tolerance_m`` > 0).
-    Returns (correction C (4, 4), inlier share of the points used at the last radius, how
-    many were used)."""
-    C, fitness, used = np.asarray(start, dtype=np.float64), 0.0, len(model_w)
-    for radius in p.icp_radii_m:
-        source = model_w
-        if view.visible is not None and p.visible_tolerance_m > 0:
-            seen = view.visible(transform_points(C, model_w), p.visible_tolerance_m)
-            if seen.sum() >= 3:
-                source = model_w[seen]
-        used = len(source)
-        C, fitness = guarded_icp(source, view.points, C, radius, p.normal_radius_m, p.max_rotation_deg)
-    return C, fitness, used
-
-
-def register_rest_view(model_w: np.ndarray, view: RestView, up: np.ndarray | None,
-                       p: RestRegistrationParams) -> tuple[np.ndarray, float, float]:
-    """``fit_rest_view`` from the predicted pose and from it turned by each of
-    ``p.yaw_starts_deg`` about the table normal ``up`` (3,) through the model's centroid (no
-    ``up``: the predicted pose only); the fit with the highest inlier share, the first of
-    equals. A roundish object's partial view has more than one basin in yaw, and the predicted
-    pose alone can end in the wrong one (``tests/data/cat_turned_basin.npz``). Returns
-    (correction C (4, 4), its inlier share, the start's turn in degrees)."""
-    c_w = np.asarray(model_w, dtype=np.float64).mean(axis=0)
-    best = None
-    for yaw in (p.yaw_starts_deg if up is not None else (0.0,)):
-        C, fitness, _ = fit_rest_view(model_w, view, turn_about(up, yaw, c_w) if yaw else np.eye(4), p)
-        if best is None or fitness > best[1]:
-            best = (C, fitness, float(yaw))
-    return best
-
-
 def first_rest_model(model: np.ndarray, track: np.ndarray, segments: list[list[int]],
                      view_of: Callable[[list[int], float], RestView], p: RestRegistrationParams) -> np.ndarray:
     """The object's model (N, 3, object frame) measured again in the first rest segment's view
@@ -281,24 +215,27 @@ def first_rest_model(model: np.ndarray, track: np.ndarray, segments: list[list[i
     return model
 
 
-def crop_to_model(view: RestView, model_w: np.ndarray, crop_m: float) -> RestView:
-    """``view`` with only its points within ``crop_m`` of the predicted model ``model_w`` (N, 3,
-    world): the registration's target."""
-    from scipy.spatial import cKDTree
-
-    points = view.points
-    if len(points):
-        near = cKDTree(model_w).query(points, distance_upper_bound=crop_m)[0] < crop_m
-    else:
-        near = np.zeros(0, bool)
-    return RestView(points[near], view.visible, view.colour_of)
-
-
 def min_target_points(first_view_points: int, p: RestRegistrationParams) -> int:
     """Fewest target points a rest segment is registered on: ``p.min_points``, or for an object
     of which the first rest's view showed ``first_view_points`` (its target there) too few for
     that, ``p.min_points_share`` of them, never below ``p.min_points_floor``."""
     return int(max(p.min_points_floor, min(p.min_points, np.ceil(p.min_points_share * first_view_points))))
+
+
+def first_rest_references(model: np.ndarray, T_ref: np.ndarray, segments: list[list[int]],
+                          view_of: Callable[[list[int], float], RestView],
+                          p: RestRegistrationParams) -> tuple[int, ColouredPoints | None]:
+    """What the later rests are measured against, from the first rest's view: the fewest
+    target points a rest is registered on (``min_target_points`` of the object's points
+    there) and the model's colours there (``model`` (N, 3, object frame) at ``T_ref``; NaN
+    without colour). (``p.min_points``, None) without segments."""
+    if not segments:
+        return p.min_points, None
+    first_view = view_of(evenly_spaced(segments[0], p.view_frames), p.view_min_share)
+    model_w = transform_points(T_ref, model)
+    fewest = min_target_points(len(crop_to_model(first_view, model_w, p.crop_m).points), p)
+    colours = first_view.colour_of(model_w) if first_view.colour_of is not None else np.full(model.shape, np.nan)
+    return fewest, ColouredPoints(model, colours)
 
 
 def register_segment(model_w: np.ndarray, target: RestView, seg: list[int], views: int, up: np.ndarray | None,
@@ -388,8 +325,7 @@ def register_rest_segments(track: np.ndarray, kept: list[int], model_object: np.
     model = first_rest_model(np.asarray(model_object, dtype=np.float64), track, segments, view_of, p)
     finest = min(p.icp_radii_m)
     centroid = model.mean(axis=0) if len(model) else np.zeros(3)
-    D = np.eye(4)
-    C_world = np.eye(4)
+    D, C_world = np.eye(4), np.eye(4)
     keys = [(segments[0][0], segments[0][-1], np.eye(4))] if segments else []
     T_ref = track[segments[0][0]] if segments else np.eye(4)
     sym = symmetric_setup(model, T_ref, segments, view_of, up, p)
@@ -401,12 +337,7 @@ def register_rest_segments(track: np.ndarray, kept: list[int], model_object: np.
         keys = [(first_frame, first_frame, np.eye(4))]
         sym = symmetric_setup(model, T_ref, segments, view_of, up, p)
     results = []
-    fewest, colours = p.min_points, None
-    if segments:
-        first_view = view_of(evenly_spaced(segments[0], p.view_frames), p.view_min_share)
-        fewest = min_target_points(len(crop_to_model(first_view, transform_points(T_ref, model), p.crop_m).points), p)
-        colours = ColouredPoints(model, first_view.colour_of(transform_points(T_ref, model))
-                                 if first_view.colour_of is not None else np.full(model.shape, np.nan))
+    fewest, colours = first_rest_references(model, T_ref, segments, view_of, p)
     for seg in segments[1:]:
         # the track is constant over a rest segment: one predicted model for all its frames
         t = seg[0]

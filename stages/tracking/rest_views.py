@@ -45,3 +45,16 @@ def evenly_spaced(frames: list[int], count: int) -> list[int]:
         return [frames[len(frames) // 2]]
     picks = np.linspace(0, len(frames) - 1, min(count, len(frames))).round().astype(int)
     return [frames[i] for i in dict.fromkeys(picks.tolist())]
+
+
+def crop_to_model(view: RestView, model_w: np.ndarray, crop_m: float) -> RestView:
+    """``view`` with only its points within ``crop_m`` of the predicted model ``model_w`` (N, 3,
+    world): the registration's target."""
+    from scipy.spatial import cKDTree
+
+    points = view.points
+    if len(points):
+        near = cKDTree(model_w).query(points, distance_upper_bound=crop_m)[0] < crop_m
+    else:
+        near = np.zeros(0, bool)
+    return RestView(points[near], view.visible, view.colour_of)

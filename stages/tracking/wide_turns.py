@@ -24,7 +24,8 @@ import numpy as np
 
 from pipeline.params import non_negative, share
 from stages.geometry.transforms import rotation_angle, transform_points
-from stages.tracking.rest_views import RestView
+from stages.tracking.rest_icp import keep_pinned_shift, register_rest_view
+from stages.tracking.rest_views import RestView, crop_to_model
 from stages.tracking.symmetry import turn_about
 
 
@@ -55,8 +56,6 @@ def best_wide_turn(model_w: np.ndarray, view, up: np.ndarray, own_fitness: float
     ``q.min_gain`` and reaches ``rest_p.min_fitness``; else None. Returns (correction C
     (4, 4), its inlier share, the start's turn in degrees, its rotation in degrees) or None.
     ``rest_p``: the ``RestRegistrationParams``."""
-    from stages.tracking.rest_registration import crop_to_model, register_rest_view
-
     starts = wide_turn_starts(q.step_deg, max((abs(y) for y in rest_p.yaw_starts_deg), default=0.0))
     if not starts or len(model_w) < 3 or not len(view.points):
         return None
@@ -96,8 +95,6 @@ def turn_segment(res, C, model_w: np.ndarray, view, up: np.ndarray, guess: np.nd
     as well, only its texture tells) than at the pose the rest had, ``C @ guess`` (``guess``:
     the predicted T_world_object); the shift it gives the centroid is checked as a
     registration's is. ``view``: the rest's whole ``RestView``. Returns (res, C)."""
-    from stages.tracking.rest_registration import crop_to_model, keep_pinned_shift
-
     q, sym = rest_p.wide_turns, rest_p.symmetry
     wide = best_wide_turn(model_w, view, up, res.fitness if C is not None else 0.0, rest_p, q)
     if wide is None:
