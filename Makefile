@@ -6,7 +6,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 POKE   := $(BIN)/poke
 
-.PHONY: setup test test-fast reconstruct memorize bench-memorize ablation-memorize status bench bench-discovery bench-recon bench-seeds bench-scenes bench-determinism ablation clean-venv
+.PHONY: setup test test-fast reconstruct memorize bench-memorize ablation-memorize status bench bench-discovery bench-recon bench-seeds bench-scenes bench-calibration bench-determinism ablation clean-venv
 
 setup: $(STAMP)
 
@@ -56,6 +56,9 @@ bench-seeds: setup
 # The DAG over the 12 generated report scenes: poking, discovery, every per-object figure.
 bench-scenes: setup
 	$(BIN)/python bench/scenes.py $(ARGS)
+
+bench-calibration: setup
+	$(BIN)/python bench/calibration.py $(ARGS)
 
 # `reconstruct --force` three times on the default, and whether the checkpoints' bytes agree.
 bench-determinism: setup

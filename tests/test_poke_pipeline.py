@@ -177,6 +177,39 @@ def test_robot_masks_match_the_simulators_segmentation_of_the_arm(tiny_store):
 
 
 @pytest.mark.slow
+def test_calibration_from_the_arm_comes_back_from_a_start_4_cm_and_4_deg_off(tiny_store):
+    offset = ["-s", "calibrate.start_offset_m=0.04", "-s", "calibrate.start_offset_deg=4", "-s", "calibrate.frames=12"]
+    _poke(tiny_store, "run", "calibrate", *TINY, *offset)
+    m = json.loads(_poke(tiny_store, "show", "calibrate", "--json", *TINY, *offset).stdout)
+    result = json.loads((Path(m["path"]) / "calibration" / "calibration.json").read_text())
+    assert result["start_from_recorded"] == {"cm": 4.0, "deg": 4.0}
+    # the simulator's /tf_static is the true transform
+    assert result["from_recorded"]["cm"] < 0.3 and result["from_recorded"]["deg"] < 0.3, result["from_recorded"]
+    res = result["residuals"]
+    assert res["result"]["agreeing_share"] > 0.9 > res["start"]["agreeing_share"]
+    assert res["result"]["median_depth_error_mm"] < 5.0 < res["start"]["median_depth_error_mm"]
+    T = np.asarray(result["T_world_cam"])
+    assert np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-9)
+    assert (Path(m["path"]) / "calibration" / "outline.png").stat().st_size > 1000
+    # with configs/variants/calibrated.yaml the later stages read calibrate's recording, whose
+    # /tf_static has the calibrated camera: the arm's masks come out as from the recorded one
+    calibrated = [*TINY, "-c", "configs/variants/calibrated.yaml", *offset]
+    _poke(tiny_store, "run", "robot_masks", *calibrated)
+    _poke(tiny_store, "run", "robot_masks", *TINY)
+    masks = json.loads(_poke(tiny_store, "show", "robot_masks", "--json", *calibrated).stdout)
+    assert masks["inputs"]["recording"]["stage"] == "calibrate"
+    import imageio.v3 as iio
+
+    plain = Path(json.loads(_poke(tiny_store, "show", "robot_masks", "--json", *TINY).stdout)["path"]) / "masks"
+    ious = []
+    for png in sorted(plain.glob("*.png"))[::5]:
+        a, b = iio.imread(png) > 0, iio.imread(Path(masks["path"]) / "masks" / png.name) > 0
+        if a.any():
+            ious.append((a & b).sum() / (a | b).sum())
+    assert ious and min(ious) > 0.9, ious
+
+
+@pytest.mark.slow
 def test_flow_is_stored_per_pair_and_quiet_on_the_static_background(tiny_store):
     import imageio.v3 as iio
     import numpy as np

@@ -31,6 +31,10 @@ class RobotRenderer:
         self.proj = self.camera.gl_projection(near, far)
         self.near, self.far = near, far
 
+    def set_camera(self, T_world_cam: np.ndarray) -> None:
+        """Render from ``T_world_cam`` (4, 4) from now on."""
+        self.view = gl_view_matrix(np.asarray(T_world_cam, dtype=float))
+
     def render(self, joint_positions: dict[str, float]) -> tuple[np.ndarray, np.ndarray]:
         """The arm at ``joint_positions`` (name -> radians): its silhouette, (H, W) bool, and
         its z-depth in metres, (H, W) float64, inf where the arm is not."""
