@@ -25,7 +25,7 @@ def run(ctx) -> None:
 
     import numpy as np
 
-    from stages.calibration.hand_eye import calibrate_camera, offset_transform
+    from stages.calibration.hand_eye import calibrate_camera
     from stages.calibration.previews import calibration_outline
     from stages.recording.camera_pose import write_with_camera_pose
     from stages.recording.reader import Recording
@@ -41,9 +41,8 @@ def run(ctx) -> None:
     result["tf_static"] = write_with_camera_pose(ctx.inputs["recording"], ctx.outputs["recording"],
                                                  np.asarray(result["T_world_cam"]))
     (out / "calibration.json").write_text(json.dumps(result, indent=1))
-    T_recorded = np.linalg.inv(rec.transform("world", arm.base_frame)) @ rec.T_world_cam
-    T_start = T_recorded @ offset_transform(p.start_offset_m, p.start_offset_deg, p.start_offset_seed)
-    calibration_outline(rec, urdf, result["frames"], T_start, np.asarray(result["T_base_cam"]), out / "outline.png")
+    calibration_outline(rec, urdf, result["frames"], np.asarray(result["T_base_cam_start"]),
+                        np.asarray(result["T_base_cam"]), out / "outline.png")
     res = result["residuals"]
     ctx.metrics.update(frames_used=result["frames_used"], from_recorded=result["from_recorded"],
                        start_from_recorded=result["start_from_recorded"], residuals=res)

@@ -92,12 +92,12 @@ def point_to_plane_step(source: np.ndarray, target: np.ndarray, normals: np.ndar
 @dataclass
 class ArmView:
     """One frame's arm as rendered at an estimate (base-frame points, (N, 3)) and what the
-    camera measured (camera-frame points (M, 3), their normals (M, 3), and the depth (H, W))."""
+    camera measured (camera-frame points (M, 3), their normals (M, 3), a KD-tree of the points)."""
 
     arm_base: np.ndarray
     measured: np.ndarray
     normals: np.ndarray
-    depth: np.ndarray
+    tree: object
 
 
 def measured_cloud(camera: PinholeCamera, depth: np.ndarray, neighbours: int) -> tuple[np.ndarray, np.ndarray]:
@@ -129,14 +129,11 @@ def render_arm_points(renderer, joints: dict[str, float], T_base_cam: np.ndarray
 def align(views: list[ArmView], T_cam_base: np.ndarray, radius_m: float, p: CalibrationParams) -> np.ndarray:
     """``T_cam_base`` (4, 4) refined by ``p.iterations`` shared point-to-plane steps: every
     frame's arm points paired with that frame's nearest measured point within ``radius_m``."""
-    from scipy.spatial import cKDTree
-
-    trees = [cKDTree(v.measured) for v in views]
     for _ in range(p.iterations):
         src, dst, nrm = [], [], []
-        for v, tree in zip(views, trees):
+        for v in views:
             a = transform_points(T_cam_base, v.arm_base)
-            d, idx = tree.query(a, distance_upper_bound=radius_m)
+            d, idx = v.tree.query(a, distance_upper_bound=radius_m)
             ok = d < radius_m
             src.append(a[ok])
             dst.append(v.measured[idx[ok]])
@@ -183,6 +180,8 @@ def calibrate_camera(rec, urdf, base_frame: str, p: CalibrationParams, progress)
     the result (``T_base_cam`` and ``T_world_cam`` as nested lists, the frames used, the
     residuals at the start, at the recording's transform and at the result, and how far the
     result is from each)."""
+    from scipy.spatial import cKDTree
+
     from stages.robot.renderer import RobotRenderer
 
     width, height = rec.image_size
@@ -193,6 +192,7 @@ def calibrate_camera(rec, urdf, base_frame: str, p: CalibrationParams, progress)
     names, joints = frames_far_apart(rec, p)
     depth = {f.index: f.depth for f in rec.frames(sorted(joints))}
     measured = {i: measured_cloud(camera, d, p.normal_neighbours) for i, d in depth.items()}
+    measured = {i: (pts, n, cKDTree(pts)) for i, (pts, n) in measured.items()}
     T = start
     with RobotRenderer(urdf, np.eye(4), rec.K, width, height, start) as renderer:
         for radius in progress(list(p.radii_m), desc="calibrate", unit="radius"):
@@ -200,7 +200,7 @@ def calibrate_camera(rec, urdf, base_frame: str, p: CalibrationParams, progress)
             for i, q in joints.items():
                 arm, rendered = render_arm_points(renderer, dict(zip(names, q)), T, camera, p.max_points_per_frame)
                 if np.isfinite(rendered).sum() >= p.min_arm_pixels:
-                    views.append(ArmView(arm, *measured[i], depth[i]))
+                    views.append(ArmView(arm, *measured[i]))
             if not views:
                 raise ValueError(f"{rec.path}: the arm covers fewer than {p.min_arm_pixels} pixels in every one of "
                                  f"{len(joints)} frames at the camera's pose: is it in view?")
@@ -216,6 +216,7 @@ def calibrate_camera(rec, urdf, base_frame: str, p: CalibrationParams, progress)
         report = {"start": residuals(start), "recorded": residuals(recorded), "result": residuals(T)}
     return {
         "T_base_cam": np.round(T, 9).tolist(), "T_world_cam": np.round(T_world_base @ T, 9).tolist(),
+        "T_base_cam_start": np.round(start, 9).tolist(),
         "frames": sorted(joints), "frames_used": len(views), "residuals": report,
         "from_recorded": dict(zip(("cm", "deg"), np.round(pose_change(recorded, T), 4).tolist())),
         "start_from_recorded": dict(zip(("cm", "deg"), np.round(pose_change(recorded, start), 4).tolist())),

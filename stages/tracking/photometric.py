@@ -56,16 +56,25 @@ def twist_score(model: ColouredPoints, T_world_object: np.ndarray, axis: Revolut
     ``colour_of(points_w)`` -> (N, 3), NaN where unseen), over the points it shows; (score,
     how many points took part); (-1, count) with fewer than ``min_points``."""
     turned = turn_about_axis(model.points, axis.point, axis.direction, angle)
-    world = transform_points(T_world_object, turned)
-    seen = visible(world, tolerance_m)
-    cols = np.full((len(world), 3), np.nan)
+    return seen_colour_correlation(model.colours, transform_points(T_world_object, turned), visible, colour_of,
+                                   tolerance_m, min_points)
+
+
+def seen_colour_correlation(colours: np.ndarray, points_w: np.ndarray, visible, colour_of, tolerance_m: float,
+                            min_points: int) -> tuple[float, int]:
+    """The correlation of ``colours`` (N, 3) with the view's colour at the world points
+    ``points_w`` (N, 3) that its depth shows (``visible(points_w, tol)``, ``colour_of``, as
+    ``twist_score`` takes them); (score, how many took part), (-1, count) with fewer than
+    ``min_points``."""
+    seen = visible(points_w, tolerance_m)
+    cols = np.full((len(points_w), 3), np.nan)
     if seen.any():
-        cols[seen] = colour_of(world[seen])
+        cols[seen] = colour_of(points_w[seen])
     seen &= np.isfinite(cols).all(axis=1)
     count = int(seen.sum())
     if count < min_points:
         return -1.0, count
-    return colour_correlation(model.colours[seen], cols[seen]), count
+    return colour_correlation(colours[seen], cols[seen]), count
 
 
 def best_twist(model: ColouredPoints, T_world_object: np.ndarray, axis: RevolutionAxis, visible, colour_of,

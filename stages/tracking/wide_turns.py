@@ -1,15 +1,15 @@
 """A rest registered again from turns all round the table normal.
 
-In a fast push the chained track can lose most of a turn, or turn the other way (a mug spun
-by 46 degrees came out turned 29 degrees back). The rest registration's ICP starts within a
-few degrees of the carried pose and trusts corrections up to ``max_rotation_deg``, so such a
-rest ends in a wrong basin that still fits well: the mug's body fits at any turn, only its
-handle tells. Here the rest is also fitted from turns of every ``step_deg`` about the table
-normal through the model's centroid, against the scene around the model swept through those
-turns (the true place of a part such as the handle may lie outside the crop around the
-predicted pose), and a turned fit replaces the rest's registration only where its inlier
-share beats it by ``min_gain``: a wrong turn of a nearly round object fits about as well as
-the right one, and then the carried pose stays.
+In a fast push the chained track can lose most of a turn, or turn the other way. The rest
+registration's ICP starts within a few degrees of the carried pose and trusts corrections up
+to ``max_rotation_deg``, so such a rest ends in a wrong basin that still fits well: a mug's
+body fits at any turn, only its handle tells. Here the rest is also fitted from turns of every
+``step_deg`` about the table normal through the model's centroid, against the scene around the
+model swept through those turns (the true place of a part such as the handle may lie outside
+the crop around the predicted pose). A turned fit replaces the rest's registration only where
+its inlier share beats it by ``min_gain`` and the object's colours agree better there by
+``min_colour_gain``: a box turned half round fits its depth as well as the right pose, only its
+texture tells, so an untextured object is never turned this way.
 
 Objects found symmetric about the table normal (``stages.tracking.symmetry``) are not searched:
 their turn is measured from the colour. Units: metres, degrees in the params.
@@ -25,7 +25,7 @@ import numpy as np
 from pipeline.params import non_negative, share
 from stages.geometry.transforms import rotation_angle, transform_points
 from stages.tracking.rest_icp import keep_pinned_shift, register_rest_view
-from stages.tracking.rest_views import RestView, crop_to_model
+from stages.tracking.rest_views import crop_to_model
 from stages.tracking.symmetry import turn_about
 
 
@@ -61,7 +61,7 @@ def best_wide_turn(model_w: np.ndarray, view, up: np.ndarray, own_fitness: float
         return None
     c_w = model_w.mean(axis=0)
     swept = np.vstack([transform_points(turn_about(up, yaw, c_w), model_w) for yaw in (0.0, *starts)])
-    target = crop_to_model(RestView(view.points, view.visible, view.colour_of), swept, rest_p.crop_m)
+    target = crop_to_model(view, swept, rest_p.crop_m)
     if len(target.points) < 3:
         return None
     C, fitness, yaw = register_rest_view(model_w, target, up, dataclasses.replace(rest_p, yaw_starts_deg=starts))
@@ -74,17 +74,12 @@ def pose_colour_score(colours, T_world_object: np.ndarray, view, tolerance_m: fl
     """Colour correlation of the object's ``colours`` (``photometric.ColouredPoints``, object
     frame) placed at ``T_world_object`` (4, 4) with the ``view``'s colour where its depth shows
     them; -1 with fewer than ``min_points`` of them seen or no colour in the view."""
-    from stages.tracking.photometric import colour_correlation
+    from stages.tracking.photometric import seen_colour_correlation
 
     if view.colour_of is None or view.visible is None or not len(colours.points):
         return -1.0
-    world = transform_points(T_world_object, colours.points)
-    seen = view.visible(world, tolerance_m)
-    cols = np.full((len(world), 3), np.nan)
-    if seen.any():
-        cols[seen] = view.colour_of(world[seen])
-    seen &= np.isfinite(cols).all(axis=1)
-    return colour_correlation(colours.colours[seen], cols[seen]) if seen.sum() >= min_points else -1.0
+    return seen_colour_correlation(colours.colours, transform_points(T_world_object, colours.points), view.visible,
+                                   view.colour_of, tolerance_m, min_points)[0]
 
 
 def turn_segment(res, C, model_w: np.ndarray, view, up: np.ndarray, guess: np.ndarray, colours, rest_p):
