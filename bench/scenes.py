@@ -116,14 +116,15 @@ def _spread(values: list[float]) -> dict:
 def aggregate(results: list[dict]) -> dict:
     ok = [r for r in results if "error" not in r]
     total = lambda key: sum(r[key] for r in ok)  # noqa: E731
+    share = lambda num, den: round(total(num) / total(den), 4) if total(den) else None  # noqa: E731
     objs = [f for r in ok for f in r.get("figures", {}).values()]
     beats = [sum(f["beats_mf"][0] for f in objs), sum(f["beats_mf"][1] for f in objs)]
     agg = {"scenes": len(results), "failed_seeds": [r["seed"] for r in results if "error" in r],
-           "movable_found_share": round(total("movable_found") / max(total("movable"), 1), 4),
-           "fixed_pruned_share": round(total("fixed_pruned") / max(total("fixed"), 1), 4),
+           "movable_found_share": share("movable_found", "movable"),
+           "fixed_pruned_share": share("fixed_pruned", "fixed"),
            "not_poked": sum(len(r["not_poked"]) for r in ok),
            "proposals_under_3_pokes": sum(len(r["fewer_than_3_pokes"]) for r in ok),
-           "pokes_executed_share": round(total("pokes_executed") / max(total("pokes_planned"), 1), 4)}
+           "pokes_executed_share": share("pokes_executed", "pokes_planned")}
     if objs:
         agg["objects_all_targets_share"] = round(sum(not f["missed"] for f in objs) / len(objs), 4)
         agg["median_rot_mean_deg"] = round(float(np.median([f["rot_mean_deg"] for f in objs])), 4)

@@ -337,3 +337,17 @@ def test_tiny_memorization_chain_writes_bop_sets_weights_and_scores(tiny_store):
     assert set(ev["metrics"]["oracle"]["objects"]) == {"box"}
     table = (Path(ev["path"]) / "tables" / "memorization.md").read_text()
     assert table.startswith("| object |") and "| box | oracle |" in table
+
+
+@pytest.mark.slow
+def test_grasps_planned_on_the_tiny_box_mesh_close_across_it_from_above(tiny_store):
+    _poke(tiny_store, "run", "grasp_plan", *TINY, "-s", "grasp_plan.samples=600", "-s", "grasp_plan.max_grasps=5")
+    m = _show(tiny_store, "grasp_plan")
+    box = m["metrics"]["objects"]["0"]
+    assert box["grasps"] == 5 and box["reason"] is None and box["best_tilt_deg"] <= 30.0
+    out = Path(m["path"]) / "grasps"
+    record = json.loads((out / "object_0.json").read_text())
+    # the true box is 12 x 8 x 6 cm: from above, the jaw closes across its 8 cm side (the 12 cm
+    # one is beyond the stroke less the clearance)
+    assert 0.07 < record["grasps"][0]["width_m"] < 0.09
+    assert record["counts"]["collision_free"] == 5 and (out / "object_0.png").stat().st_size > 5000

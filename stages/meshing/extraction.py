@@ -260,9 +260,16 @@ def _rasterize(xy: np.ndarray, depth: np.ndarray, faces: np.ndarray,
 
 def render_turntable(mesh: trimesh.Trimesh, path, views: int = 8, size: int = 256,
                      elevation_deg: float = 20.0) -> None:
-    """Write a PNG of `views` orthographic renders of the mesh side by side (size x
-    views*size pixels), turned about the vertical (z) axis through its bounding-box centre in
-    equal steps and seen from `elevation_deg` above the horizon.
+    """Write :func:`turntable_strip` of the mesh as a PNG."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(turntable_strip(mesh, views, size, elevation_deg)).save(path)
+
+
+def turntable_strip(mesh: trimesh.Trimesh, views: int = 8, size: int = 256, elevation_deg: float = 20.0) -> np.ndarray:
+    """(size, views * size, 3) uint8: `views` orthographic renders of the mesh side by side,
+    turned about the vertical (z) axis through its bounding-box centre in equal steps and seen
+    from `elevation_deg` above the horizon.
 
     Vertex colours (grey without them) with two-sided Lambertian shading, white background.
     A numpy z-buffer rasterizer, so it needs no OpenGL; meshes above 20k faces are decimated
@@ -300,10 +307,7 @@ def render_turntable(mesh: trimesh.Trimesh, path, views: int = 8, size: int = 25
             rgb = np.einsum("nk,nkc->nc", weights[covered], colours[faces[f]].astype(np.float64))
             image = strip[:, view * size:(view + 1) * size]
             image[covered] = np.clip(rgb * shade[f, None], 0, 255).astype(np.uint8)
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    Image.fromarray(strip).save(path)
+    return strip
 
 
 def save_mesh(mesh: trimesh.Trimesh, ply_path, glb_path) -> None:
