@@ -6,7 +6,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 POKE   := $(BIN)/poke
 
-.PHONY: setup test test-fast reconstruct memorize bench-memorize ablation-memorize status bench bench-discovery bench-recon bench-seeds bench-scenes bench-calibration bench-determinism ablation clean-venv
+.PHONY: setup test test-fast reconstruct memorize grasp bench-memorize ablation-memorize status bench bench-discovery bench-recon bench-seeds bench-scenes bench-calibration bench-determinism ablation clean-venv
 
 setup: $(STAMP)
 
@@ -29,6 +29,11 @@ reconstruct: setup
 # meshes, PVNet, poses in the test images, then the memorization table.
 memorize: setup
 	$(POKE) run evaluate_memorization $(ARGS) && cat "$$($(POKE) show evaluate_memorization --path)"/tables/memorization.md
+
+# Grasps planned on the meshes, executed in the simulated test scenes at the estimated poses,
+# scored beside the oracle's (true models at true poses): the grasp table.
+grasp: setup
+	$(POKE) run evaluate_grasp $(ARGS) && cat "$$($(POKE) show evaluate_grasp --path)"/tables/grasp.md
 
 # Times each memorization stage (forced reruns of synthesize, train_pvnet, estimate_pose).
 bench-memorize: setup

@@ -138,7 +138,7 @@ def test_ground_truth_is_read_by_evaluation_stages_only():
     dag = Project.find(REPO).dag()
     for stage in dag.stages.values():
         for local, ref in stage.input_refs.items():
-            reads_gt = ref.stage in ("poke", "test_scenes") and ref.output in (None, "gt")
+            reads_gt = ref.stage in ("poke", "test_scenes", "grasp") and ref.output in (None, "gt")
             if reads_gt:
                 assert stage.name.startswith("evaluate"), \
                     f"stage '{stage.name}' input '{local}' reads poke's ground truth"
@@ -351,3 +351,28 @@ def test_grasps_planned_on_the_tiny_box_mesh_close_across_it_from_above(tiny_sto
     # one is beyond the stroke less the clearance)
     assert 0.07 < record["grasps"][0]["width_m"] < 0.09
     assert record["counts"]["collision_free"] == 5 and (out / "object_0.png").stat().st_size > 5000
+
+
+@pytest.mark.slow
+def test_the_tiny_box_is_grasped_in_the_test_scenes_and_scored_beside_the_oracle(tiny_store):
+    from stages.robot.interface import Workspace
+    from stages.sim.world import RobotParams
+
+    _poke(tiny_store, "run", "evaluate_grasp", *TINY)
+    grasp = _show(tiny_store, "grasp")
+    trials = json.loads((Path(grasp["path"]) / "trials" / "trials.json").read_text())["trials"]
+    assert len(trials) == grasp["metrics"]["trials"] >= 1 and grasp["metrics"]["sim_s_max"] <= 20.0
+    r = RobotParams()
+    box = Workspace(r.workspace_min, r.workspace_max)
+    for t in trials:  # every commanded tool pose lies in the workspace
+        for c in t.get("commands", []):
+            box.check(np.asarray(c["T_base_tool"]), c["what"])
+    m = _show(tiny_store, "evaluate_grasp")["metrics"]
+    obj = m["objects"]["box"]
+    assert obj["trials"] == 2 and set(obj) >= {"success_rate", "oracle_success_rate", "failures"}
+    assert obj["oracle_success_rate"] == 100.0  # the true box at its true pose: the planner and gripper work
+    assert obj["success_rate"] == 100.0 * obj["successes"] / obj["trials"]
+    assert sum(obj["failures"].values()) == obj["trials"] - obj["successes"]
+    assert m["calibration"]["trans_err_mm"] < 3.0 and m["calibration"]["rot_err_deg"] < 0.3
+    table = (Path(_show(tiny_store, "evaluate_grasp")["path"]) / "tables" / "grasp.md").read_text()
+    assert "| box |" in table and "Calibration" in table

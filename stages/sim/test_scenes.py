@@ -199,7 +199,7 @@ def settle_scene(world, desc: dict, models: list, params: TestScenesParams, k: i
         f"lower test_scenes.objects_max or test_scenes.min_gap_m")
 
 
-def _open_world(world_json: Path, scene: SceneParams):
+def open_test_world(world_json: Path, scene: SceneParams):
     """A SimWorld (``scene.depth_noise``) with the arm held at home, the same arm set-up as a
     simulation session."""
     from stages.robot.interface import MotionLimits, Workspace
@@ -240,7 +240,7 @@ def make_test_scenes(*, world_dir: Path, scene: SceneParams, params: TestScenesP
     models = write_models(Path(world_dir), desc, Path(gt_dir))
     with RecordingWriter(recording_path) as writer:
         recorder = _Recorder(desc, params, Path(gt_dir), writer, log)
-        world, arm = _open_world(world_json, scene)
+        world, arm = open_test_world(world_json, scene)
         try:
             initial_state = world.p.saveState(physicsClientId=world.cid)
             for k in progress(range(params.scenes), desc="test scenes", unit="scene"):

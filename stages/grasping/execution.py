@@ -1,0 +1,144 @@
+"""Executing a planned grasp: the object's grasps carried into the world by its estimated
+pose, the first that is clear of the table and of the other objects (their estimated poses)
+and that the arm reaches, then approach, close, lift and hold.
+
+T_world_grasp = T_world_cam . T_cam_object . T_object_grasp (the paper's
+T_gb = T_go . T_oc . T_cb, with the camera's pose in the world from the recording or from
+``calibrate``). The gripper is symmetric about its approach axis, so each grasp is tried as
+planned and turned half a turn about it, whichever the arm reaches.
+
+Units: metres, seconds; tilts in degrees.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from pipeline.params import param, positive
+from stages.grasping.gripper import ParallelJawGripper, points_inside
+from stages.grasping.planner import Grasp
+
+HALF_TURN_Z = np.diag([-1.0, -1.0, 1.0, 1.0])  # the same grasp, the fingers swapped
+
+
+@dataclass
+class GraspParams:
+    """Config section ``grasp``: choosing and executing a grasp."""
+
+    view: int = param(0, ge=0)  # the test image whose estimates are used (0: the scene's own camera)
+    scenes: int = param(0, ge=0)  # test scenes tried (0: all)
+    # the camera's pose in the world: the recording's, or the one ``calibrate`` measured
+    camera: str = param("recorded", choices=("recorded", "calibrated"))
+    # an object may rest otherwise than when it was planned: approaches kept within this of
+    # straight down in the world
+    max_tilt_deg: float = param(45.0, gt=0, le=90)
+    approach_m: float = positive(0.10)  # the straight final approach (m), as grasp_plan checked it
+    approach_speed: float = positive(0.05)  # m/s
+    lift_m: float = positive(0.15)  # the issue's 15 cm
+    lift_speed: float = positive(0.10)  # m/s
+    hold_s: float = positive(2.0)  # held up this long before the check
+    force_n: float = param(40.0, gt=0, le=80)  # grip force per finger (N): the WSG 50's up to 80
+    pad_friction: float = positive(1.0)  # the pads' Coulomb coefficient (pybullet multiplies it with the object's)
+    table_clearance_m: float = param(0.005, ge=0)  # the gripper's lowest point above the table (world z = 0)
+    collision_margin_m: float = param(0.003, ge=0)  # the hulls grown by this against the other objects
+    obstacle_points: int = positive(1500)  # surface points per other object checked
+    candidates: int = positive(20)  # grasps of the object tried, best first
+    min_holding_gap_m: float = param(0.004, ge=0)  # pads further apart than this after the hold: holding
+
+
+@dataclass
+class GraspTarget:
+    """An object to grasp in one scene: ``obj_id``, where it is believed to be
+    (``T_world_object``), its grasps in its own frame (best first) and surface points of it
+    (N, 3) in its own frame, which the other targets' trials avoid."""
+
+    obj_id: int
+    T_world_object: np.ndarray
+    grasps: list[Grasp]
+    points: np.ndarray
+
+
+def gripper_clear(T_world_grasp: np.ndarray, open_m: float, gripper: ParallelJawGripper, obstacles: np.ndarray,
+                  p: GraspParams) -> str | None:
+    """Why the gripper at ``T_world_grasp`` (4, 4), pads ``open_m`` apart, swept along its
+    approach, is not clear (None if it is): too tilted, below the table, or holding one of
+    ``obstacles`` (N, 3) world points."""
+    z = T_world_grasp[:3, 2]
+    tilt = float(np.degrees(np.arccos(np.clip(-z[2], -1.0, 1.0))))
+    if tilt > p.max_tilt_deg:
+        return "approach too tilted"
+    R, t = T_world_grasp[:3, :3], T_world_grasp[:3, 3]
+    lowest = min(float((v @ R.T + t)[:, 2].min()) for v in gripper.part_vertices(open_m))
+    if lowest < p.table_clearance_m:
+        return "gripper below the table"
+    if len(obstacles):
+        local = (obstacles - t) @ R
+        if points_inside(local, gripper.halfspaces(open_m, p.approach_m), p.collision_margin_m).any():
+            return "collides with another object"
+    return None
+
+
+def choose_grasp(grasps: list[Grasp], T_world_object: np.ndarray, gripper: ParallelJawGripper,
+                 obstacles: np.ndarray, reach: Callable[[np.ndarray], tuple[bool, str]],
+                 p: GraspParams) -> tuple[Grasp | None, np.ndarray | None, str | None, dict]:
+    """The first of ``grasps`` (best first, at most ``candidates``) that is clear
+    (:func:`gripper_clear`) and whose approach start and grasp pose ``reach(T_world_tool)``
+    accepts. -> (grasp, T_world_grasp, None, rejections) or (None, None, the commonest
+    rejection, rejections)."""
+    why: Counter = Counter()
+    if not grasps:
+        return None, None, "no grasp planned", {}
+    for g in grasps[: p.candidates]:
+        for turn in (np.eye(4), HALF_TURN_Z):
+            T = T_world_object @ g.T_object_grasp @ turn
+            reason = gripper_clear(T, g.open_m, gripper, obstacles, p)
+            if reason is None:
+                ok, msg = reach(approach_start(T, p.approach_m))
+                ok2, msg2 = reach(T) if ok else (False, msg)
+                if ok and ok2:
+                    return g, T, None, dict(why)
+                reason = "out of reach: " + (msg if not ok else msg2).split(" (")[0]
+            why[reason] += 1
+    return None, None, why.most_common(1)[0][0], dict(why)
+
+
+def approach_start(T_world_grasp: np.ndarray, approach_m: float) -> np.ndarray:
+    """(4, 4) the grasp pose moved back ``approach_m`` along its approach axis."""
+    T = T_world_grasp.copy()
+    T[:3, 3] -= T[:3, 2] * approach_m
+    return T
+
+
+def execute_grasp(arm, gripper, T_base_grasp: np.ndarray, open_m: float, p: GraspParams,
+                  wait: Callable[[float], None], log: list) -> dict:
+    """Open, move above the grasp (a joint move where the arm has inverse kinematics),
+    approach straight, close, lift ``lift_m`` straight up (base z is world z), hold ``hold_s``.
+    ``log`` gets each commanded tool pose. -> {"holding": pads apart after the hold, "gap_m",
+    "stopped": the robot error that ended it early, or None}."""
+    from stages.robot.interface import RobotError
+
+    start = approach_start(T_base_grasp, p.approach_m)
+    lift = T_base_grasp.copy()
+    lift[2, 3] += p.lift_m
+    try:
+        gripper.open_to(open_m)
+        log.append(("above", start))
+        if hasattr(arm, "inverse_kinematics"):
+            q, _, _ = arm.inverse_kinematics(start)
+            arm.move_joints(q, arm.limits.max_joint_speed * 0.7, arm.limits.max_joint_accel * 0.7)
+        else:
+            arm.move_linear(start, arm.limits.max_linear_speed * 0.5, arm.limits.max_linear_accel * 0.5)
+        log.append(("grasp", T_base_grasp))
+        arm.move_linear(T_base_grasp, p.approach_speed, 0.5)
+        gripper.close(p.force_n)
+        log.append(("lift", lift))
+        arm.move_linear(lift, p.lift_speed, 0.5)
+        wait(p.hold_s)
+    except RobotError as err:
+        return {"holding": False, "gap_m": round(gripper.gap(), 5), "stopped": str(err)}
+    gap = gripper.gap()
+    return {"holding": bool(gap > p.min_holding_gap_m), "gap_m": round(gap, 5), "stopped": None}

@@ -1,0 +1,62 @@
+"""What to grasp in each test scene: the objects ``estimate_pose`` found in one test image,
+each at its estimated pose carried into the world by that image's camera pose, with its
+grasp set and surface points of its mesh (for the other trials' collision checks)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from stages.grasping.execution import GraspTarget
+from stages.grasping.object_grasps import load_grasps
+
+
+def image_cameras(recording: Path) -> dict[tuple[int, int], np.ndarray]:
+    """{(scene_id, im_id): T_world_cam (4, 4)} from a test recording's ``test_image`` events."""
+    from stages.recording.reader import Recording
+
+    out = {}
+    for ev in Recording(recording).poke_events():
+        if ev.get("event") == "test_image":
+            out[(int(ev["scene_id"]), int(ev["im_id"]))] = np.asarray(ev["T_world_cam"], dtype=np.float64)
+    if not out:
+        raise ValueError(f"{recording}: no test_image events, so no camera pose per test image")
+    return out
+
+
+def surface_points(meshes_dir: Path, count: int) -> dict[int, np.ndarray]:
+    """{obj_id: (count, 3) surface points in the object frame} of ``object_<id>.ply`` (obj_id = id + 1)."""
+    import trimesh
+
+    from stages.memorization.synthetic_set import load_meshes
+
+    return {oid + 1: np.asarray(trimesh.sample.sample_surface(m, count, seed=0)[0])
+            for oid, m in load_meshes(meshes_dir).items()}
+
+
+def estimated_targets(poses_json: Path, cameras: dict, grasps_dir: Path, points: dict[int, np.ndarray],
+                      view: int, T_world_cam_view: np.ndarray | None = None) -> dict[int, list[GraspTarget]]:
+    """{scene_id: targets} from ``estimate_pose``'s ``poses.json``: image ``view`` of each scene,
+    each found object at T_world_cam . T_cam_object (after ICP), T_world_cam from ``cameras``
+    (:func:`image_cameras`) or ``T_world_cam_view`` where given (a calibrated camera), with
+    ``grasps_dir/object_<obj_id - 1>.json``'s grasps (none where it has no grasp set)."""
+    data = json.loads(Path(poses_json).read_text())
+    out: dict[int, list[GraspTarget]] = {}
+    for im in data["images"]:
+        if int(im["im_id"]) != view:
+            continue
+        k = int(im["scene_id"])
+        if (k, view) not in cameras:
+            raise ValueError(f"{poses_json}: scene {k} image {view} has no camera pose in the test recording")
+        T_world_cam = cameras[(k, view)] if T_world_cam_view is None else T_world_cam_view
+        targets = []
+        for found in im["objects"]:
+            obj_id = int(found["obj_id"])
+            path = Path(grasps_dir) / f"object_{obj_id - 1}.json"
+            grasps = load_grasps(path)[0] if path.is_file() else []
+            targets.append(GraspTarget(obj_id, T_world_cam @ np.asarray(found["T_cam_object_icp"], dtype=np.float64),
+                                       grasps, points.get(obj_id, np.zeros((0, 3)))))
+        out[k] = targets
+    return out
