@@ -8,7 +8,9 @@ calibrated``); the first clear of the table and of the other found objects, and 
 is executed: approach, close, lift 15 cm, hold 2 s (``stages.grasping.execution``). Writes
 ``trials/trials.json`` (per trial what was chosen, commanded and sensed, or why nothing was)
 and ``gt/truth.json`` (the simulator's object poses before and after each trial, for
-``evaluate_grasp`` only).
+``evaluate_grasp`` only). With ``grasp.backend: ur_rtde_dry_run`` the same choice and moves go
+to a dry-run UR5 (``scene.robot``'s limits and workspace) and gripper instead, every command
+validated and logged (``stages.grasping.real_robot``); there is no truth then.
 """
 
 from __future__ import annotations
@@ -36,14 +38,21 @@ def run(ctx) -> None:
         T_cam = np.asarray(json.loads((i["calibration"] / "calibration.json").read_text())["T_world_cam"])
     targets = estimated_targets(i["poses"] / "poses.json", image_cameras(i["test_recording"]), i["grasps"],
                                 surface_points(i["meshes"], p.obstacle_points), p.view, T_cam)
-    trials, truth = grasp_test_scenes(i["world"], ctx.params.scene, ctx.params.test_scenes,
-                                      lambda k: targets.get(k, []), p, ctx.workdir, ctx.progress, ctx.log)
+    if p.backend == "ur_rtde_dry_run":
+        from stages.grasping.real_robot import dry_run_trials
+        from stages.sim.session import robot_base_in_world
+
+        trials, truth = dry_run_trials(targets, ctx.params.scene.robot, robot_base_in_world(ctx.params.scene), p,
+                                       ctx.progress, ctx.log), []
+    else:
+        trials, truth = grasp_test_scenes(i["world"], ctx.params.scene, ctx.params.test_scenes,
+                                          lambda k: targets.get(k, []), p, ctx.workdir, ctx.progress, ctx.log)
     ctx.outputs["trials"].mkdir()
     (ctx.outputs["trials"] / "trials.json").write_text(json.dumps({"trials": trials}, indent=1))
     ctx.outputs["gt"].mkdir()
     (ctx.outputs["gt"] / "truth.json").write_text(json.dumps({"trials": truth}, indent=1))
     ctx.metrics.update(trials=len(trials), executed=sum(t["executed"] for t in trials),
-                       holding=sum(t["holding"] for t in trials),
+                       holding=sum(bool(t["holding"]) for t in trials),
                        sim_s_max=max((t.get("sim_s", 0.0) for t in trials), default=0.0))
 
 

@@ -376,3 +376,14 @@ def test_the_tiny_box_is_grasped_in_the_test_scenes_and_scored_beside_the_oracle
     assert m["calibration"]["trans_err_mm"] < 3.0 and m["calibration"]["rot_err_deg"] < 0.3
     table = (Path(_show(tiny_store, "evaluate_grasp")["path"]) / "tables" / "grasp.md").read_text()
     assert "| box |" in table and "Calibration" in table
+    # the same grasps to a dry-run UR5 through ur-rtde: every move logged, inside the workspace
+    dry = ["-s", "grasp.backend=ur_rtde_dry_run"]
+    _poke(tiny_store, "run", "grasp", *TINY, *dry)
+    shown = json.loads(_poke(tiny_store, "show", "grasp", "--json", *TINY, *dry).stdout)
+    dry_trials = json.loads((Path(shown["path"]) / "trials" / "trials.json").read_text())["trials"]
+    assert [t["obj_id"] for t in dry_trials] == [t["obj_id"] for t in trials]
+    for t in (t for t in dry_trials if t["executed"]):
+        assert [c["cmd"] for c in t["arm_commands"]] == ["moveL"] * 3
+        assert [c["cmd"] for c in t["gripper_commands"]] == ["open", "close"]
+        for c in t["arm_commands"]:
+            assert all(lo <= x <= hi for x, lo, hi in zip(c["pose"][:3], r.workspace_min, r.workspace_max))

@@ -29,6 +29,9 @@ HALF_TURN_Z = np.diag([-1.0, -1.0, 1.0, 1.0])  # the same grasp, the fingers swa
 class GraspParams:
     """Config section ``grasp``: choosing and executing a grasp."""
 
+    # where the grasps go: the simulated UR5 + WSG 50, or a dry-run UR5 through ur-rtde (every
+    # command validated and logged, none sent: there is no WSG 50 driver here)
+    backend: str = param("pybullet", choices=("pybullet", "ur_rtde_dry_run"))
     view: int = param(0, ge=0)  # the test image whose estimates are used (0: the scene's own camera)
     scenes: int = param(0, ge=0)  # test scenes tried (0: all)
     # the camera's pose in the world: the recording's, or the one ``calibrate`` measured
@@ -114,12 +117,16 @@ def approach_start(T_world_grasp: np.ndarray, approach_m: float) -> np.ndarray:
 
 
 def execute_grasp(arm, gripper, T_base_grasp: np.ndarray, open_m: float, p: GraspParams,
-                  wait: Callable[[float], None], log: list) -> dict:
+                  wait: Callable[[float], None], log: list, limits=None) -> dict:
     """Open, move above the grasp (a joint move where the arm has inverse kinematics),
     approach straight, close, lift ``lift_m`` straight up (base z is world z), hold ``hold_s``.
-    ``log`` gets each commanded tool pose. -> {"holding": pads apart after the hold, "gap_m",
-    "stopped": the robot error that ended it early, or None}."""
+    The moves to the approach start go at 70 % (joint) or 50 % (linear) of ``limits`` (the
+    arm's ``MotionLimits``; default ``arm.limits``). ``log`` gets each commanded tool pose. ->
+    {"holding": pads apart after the hold, "gap_m", "stopped": the robot error that ended it
+    early, or None}."""
     from stages.robot.interface import RobotError
+
+    limits = arm.limits if limits is None else limits
 
     start = approach_start(T_base_grasp, p.approach_m)
     lift = T_base_grasp.copy()
@@ -129,9 +136,9 @@ def execute_grasp(arm, gripper, T_base_grasp: np.ndarray, open_m: float, p: Gras
         log.append(("above", start))
         if hasattr(arm, "inverse_kinematics"):
             q, _, _ = arm.inverse_kinematics(start)
-            arm.move_joints(q, arm.limits.max_joint_speed * 0.7, arm.limits.max_joint_accel * 0.7)
+            arm.move_joints(q, limits.max_joint_speed * 0.7, limits.max_joint_accel * 0.7)
         else:
-            arm.move_linear(start, arm.limits.max_linear_speed * 0.5, arm.limits.max_linear_accel * 0.5)
+            arm.move_linear(start, limits.max_linear_speed * 0.5, limits.max_linear_accel * 0.5)
         log.append(("grasp", T_base_grasp))
         arm.move_linear(T_base_grasp, p.approach_speed, 0.5)
         gripper.close(p.force_n)

@@ -30,6 +30,7 @@ MESH_SCALE = 0.001  # the finger meshes are in mm; the base mesh is in m
 PAD_CENTRE_Z_M = 0.143
 FINGER_CUT_Z_M = 0.1225  # W height between the finger's slanted root and its straight pad
 STROKE_M = 0.110  # the WSG 50-110's stroke: the widest gap between the pads
+MAX_OPEN_M = 0.124  # the widest the model's finger joints open (their SDF limit: 10 mm outwards each)
 PAD_HALF_WIDTH_M = 0.010  # the pad's half extent across the closing axis (y), from its mesh
 
 
@@ -117,8 +118,8 @@ def load_wsg50(stroke_m: float = STROKE_M) -> ParallelJawGripper:
     reference gap that of the SDF's finger joints at zero."""
     import trimesh
 
-    if not 0.0 < stroke_m <= 0.13:
-        raise ValueError(f"a WSG 50 stroke of {stroke_m} m is outside (0, 0.13]")
+    if not 0.0 < stroke_m <= MAX_OPEN_M:
+        raise ValueError(f"a WSG 50 stroke of {stroke_m} m is outside (0, {MAX_OPEN_M}]")
     d = wsg50_mesh_dir()
     to_g = np.array([0.0, 0.0, -PAD_CENTRE_Z_M])
     left = []

@@ -25,9 +25,9 @@ class GraspPlanParams:
     # force, about friction x the pad's contact-patch radius (0.5 x 1 cm)
     torsion_m: float = non_negative(0.005)
     min_width_m: float = positive(0.01)  # narrower contacts are left out: a few mm is a rim, not a body
-    # the widest gap between the pads (m): the WSG 50-110's 110 mm; a wider gripper model
-    # (the WSG's 130 mm fingers' limit) allows up to 0.13
-    stroke_m: float = param(0.110, gt=0, le=0.13)
+    # the widest gap between the pads (m): the WSG 50-110's 110 mm; its model's finger joints
+    # open to 124 mm, the most a wider stroke can ask of it
+    stroke_m: float = param(0.110, gt=0, le=0.124)
     clearance_m: float = non_negative(0.01)  # each pad opens this far beyond its contact before closing
     approach_m: float = positive(0.10)  # the straight final approach, checked against the object all along
     collision_margin_m: float = non_negative(0.002)  # the gripper's hulls grown by this for the checks
