@@ -376,6 +376,15 @@ def test_the_tiny_box_is_grasped_in_the_test_scenes_and_scored_beside_the_oracle
     assert m["calibration"]["trans_err_mm"] < 3.0 and m["calibration"]["rot_err_deg"] < 0.3
     table = (Path(_show(tiny_store, "evaluate_grasp")["path"]) / "tables" / "grasp.md").read_text()
     assert "| box |" in table and "Calibration" in table
+    # with calibrate's camera pose in place of the recording's: the same objects, the grasps within a few mm
+    calibrated = ["-s", "grasp.camera=calibrated"]
+    _poke(tiny_store, "run", "grasp", *TINY, *calibrated)
+    shown = json.loads(_poke(tiny_store, "show", "grasp", "--json", *TINY, *calibrated).stdout)
+    cal = json.loads((Path(shown["path"]) / "trials" / "trials.json").read_text())["trials"]
+    for a, b in zip(trials, cal):
+        assert a["obj_id"] == b["obj_id"]
+        shift = np.linalg.norm(np.asarray(a["T_world_object"])[:3, 3] - np.asarray(b["T_world_object"])[:3, 3])
+        assert shift < 0.005
     # the same grasps to a dry-run UR5 through ur-rtde: every move logged, inside the workspace
     dry = ["-s", "grasp.backend=ur_rtde_dry_run"]
     _poke(tiny_store, "run", "grasp", *TINY, *dry)
