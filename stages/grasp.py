@@ -5,7 +5,9 @@ pusher swapped for a WSG 50 gripper. For every object ``estimate_pose`` found in
 image ``grasp.view``, its grasps (``grasp_plan``) are carried into the world by the estimated
 pose and the camera's pose (the recording's, or ``calibrate``'s with ``grasp.camera:
 calibrated``); the first clear of the table and of the other found objects, and reachable,
-is executed: approach, close, lift 15 cm, hold 2 s (``stages.grasping.execution``). Writes
+is executed: approach, close, lift 15 cm, hold 2 s (``stages.grasping.execution``). An object
+resting turned more than ``grasp.replan_deg`` from the rest it was planned at gets its grasps
+planned again for its rest, with ``grasp_plan``'s params. Writes
 ``trials/trials.json`` (per trial what was chosen, commanded and sensed, or why nothing was)
 and ``gt/truth.json`` (the simulator's object poses before and after each trial, for
 ``evaluate_grasp`` only). With ``grasp.backend: ur_rtde_dry_run`` the same choice and moves go
@@ -17,6 +19,7 @@ from __future__ import annotations
 
 from pipeline import Stage
 from stages.grasping.execution import GraspParams
+from stages.grasping.params import GraspPlanParams
 from stages.sim.test_scenes import TestScenesParams
 from stages.sim.world import SceneParams
 
@@ -26,7 +29,7 @@ def run(ctx) -> None:
 
     import numpy as np
 
-    from stages.grasping.targets import estimated_targets, image_cameras, surface_points
+    from stages.grasping.targets import estimated_targets, image_cameras, object_models
     from stages.sim.grasp_trials import grasp_test_scenes
 
     p: GraspParams = ctx.params.grasp
@@ -37,16 +40,17 @@ def run(ctx) -> None:
             raise ValueError("grasp.camera: calibrated is the scene camera's pose: it needs grasp.view: 0")
         T_cam = np.asarray(json.loads((i["calibration"] / "calibration.json").read_text())["T_world_cam"])
     targets = estimated_targets(i["poses"] / "poses.json", image_cameras(i["test_recording"]), i["grasps"],
-                                surface_points(i["meshes"], p.obstacle_points), p.view, T_cam)
+                                object_models(i["meshes"], p.obstacle_points), p.view, T_cam)
     if p.backend == "ur_rtde_dry_run":
         from stages.grasping.real_robot import dry_run_trials
         from stages.sim.session import robot_base_in_world
 
         trials, truth = dry_run_trials(targets, ctx.params.scene.robot, robot_base_in_world(ctx.params.scene), p,
-                                       ctx.progress, ctx.log), []
+                                       ctx.params.grasp_plan, ctx.progress, ctx.log), []
     else:
         trials, truth = grasp_test_scenes(i["world"], ctx.params.scene, ctx.params.test_scenes,
-                                          lambda k: targets.get(k, []), p, ctx.workdir, ctx.progress, ctx.log)
+                                          lambda k: targets.get(k, []), p, ctx.params.grasp_plan, ctx.workdir,
+                                          ctx.progress, ctx.log)
     ctx.outputs["trials"].mkdir()
     (ctx.outputs["trials"] / "trials.json").write_text(json.dumps({"trials": trials}, indent=1))
     ctx.outputs["gt"].mkdir()
@@ -61,7 +65,7 @@ STAGE = Stage(
     run=run,
     inputs={"world": "scene.world", "test_recording": "test_scenes.recording", "poses": "estimate_pose.poses",
             "grasps": "grasp_plan.grasps", "meshes": "mesh.meshes", "calibration": "calibrate.calibration"},
-    params={"scene": SceneParams, "test_scenes": TestScenesParams, "grasp": GraspParams},
+    params={"scene": SceneParams, "test_scenes": TestScenesParams, "grasp": GraspParams, "grasp_plan": GraspPlanParams},
     outputs={"trials": "trials", "gt": "gt"},
     description="the found objects grasped in the simulated test scenes: choose, approach, close, lift, hold",
 )

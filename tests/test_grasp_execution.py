@@ -83,12 +83,33 @@ def test_the_choice_takes_the_first_clear_reachable_grasp_turning_it_if_the_arm_
 
     grasp, T, reason, why = choose_grasp([low, good], np.eye(4), wsg, np.zeros((0, 3)), only_turned, P)
     assert grasp is good and reason is None and np.allclose(T, good.T_object_grasp @ HALF_TURN_Z)
-    assert why == {"gripper below the table": 2, "out of reach: out of reach": 1}
+    assert why["gripper below the table"] >= 2 and why["out of reach: out of reach"] == 1
     none = choose_grasp([low, good], np.eye(4), wsg, np.zeros((0, 3)), lambda T: (False, "inverse kinematics"), P)
-    assert none[0] is None and none[2] == "gripper below the table"
+    assert none[0] is None and none[2] in ("gripper below the table", "out of reach: inverse kinematics")
     assert choose_grasp([], np.eye(4), wsg, np.zeros((0, 3)), only_turned, P)[2] == "no grasp planned"
     one = dataclasses.replace(P, candidates=1)
     assert choose_grasp([low, good], np.eye(4), wsg, np.zeros((0, 3)), only_turned, one)[0] is None
+
+
+def test_an_object_resting_on_its_side_is_grasped_from_above_about_the_same_closing_axis(wsg):
+    # planned standing (approach along the object's -z), the object now lies on its side: turned
+    # 90 deg about x, its -z points along world y
+    g = _grasp(centre=(0.0, 0.0, 0.0))
+    side = np.eye(4)
+    side[:3, :3] = np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])
+    side[:3, 3] = (0.5, 0.0, 0.05)
+    as_planned = side @ g.T_object_grasp
+    assert gripper_clear(as_planned, g.open_m, wsg, np.zeros((0, 3)), P) == "approach too tilted"
+    grasp, T, reason, _ = choose_grasp([g], side, wsg, np.zeros((0, 3)), lambda T: (True, ""), P)
+    assert grasp is g and reason is None
+    assert np.allclose(T[:3, 2], [0, 0, -1], atol=1e-9)  # straight down in the world
+    assert np.allclose(np.abs(T[:3, 0]), [1, 0, 0], atol=1e-9) and np.allclose(T[:3, 3], side[:3, 3])
+    # the object's own surface where the right finger passes (4 cm out, 3 cm up in the world) refuses it
+    in_the_way = np.array([[0.5 + 0.04, 0.0, 0.05 + 0.03]])
+    assert gripper_clear(T, g.open_m, wsg, np.zeros((0, 3)), P, in_the_way) == "collides with the object"
+    own = (in_the_way - side[:3, 3]) @ side[:3, :3]  # the same point in the object frame
+    blocked = choose_grasp([g], side, wsg, np.zeros((0, 3)), lambda T: (True, ""), P, own)
+    assert blocked[0] is None or not np.allclose(blocked[1], T)  # another approach, or none
 
 
 def _pose(z=0.03):
@@ -122,3 +143,33 @@ def test_trials_are_scored_by_the_truth_and_every_failure_has_its_reason():
     low = [{**trials[0]}]
     short = [{"before": {"duck": _pose().tolist()}, "after": {"duck": _pose(0.05).tolist()}}]
     assert score_trials(low, short, scenes[:1], {1: "duck"}, {1: np.eye(4)}, 0.15, p)["duck"]["successes"] == 0
+
+
+def test_a_trial_names_the_rank_of_the_grasp_it_chose_past_the_first(wsg):
+    grasps = [_grasp(centre=(0.5, 0.0, 0.005)), _grasp(centre=(0.6, 0.0, 0.05))]
+    chosen = choose_grasp(grasps, np.eye(4), wsg, np.zeros((0, 3)), lambda T: (True, ""), P)[0]
+    assert grasps.index(chosen) == 1  # by identity: equal arrays need no comparison
+
+
+def test_an_object_turned_onto_another_face_gets_its_grasps_planned_again_for_that_rest(wsg):
+    import trimesh
+
+    from stages.grasping.execution import GraspTarget, grasps_for_rest
+    from stages.grasping.params import GraspPlanParams
+    from stages.grasping.planner import plan_grasps
+
+    plan = GraspPlanParams(samples=400, collision_points=800, max_grasps=4)
+    bar = trimesh.creation.box((0.04, 0.05, 0.16))  # a tall bar: grasped across from above when standing
+    standing = plan_grasps(bar, np.array([0.0, 0.0, 1.0]), wsg, plan).grasps
+    lying = np.eye(4)
+    lying[:3, :3] = np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])  # its +z now along world y
+    lying[:3, 3] = (0.5, 0.0, 0.025)
+    target = GraspTarget(1, lying, standing, np.zeros((0, 3)), bar, np.array([0.0, 0.0, 1.0]))
+    assert target.rest_change_deg() == pytest.approx(90.0)
+    grasps, replanned = grasps_for_rest(target, plan, P)
+    assert replanned and len(grasps) == 4
+    for g in grasps:  # planned for the rest it is in: from above in the world, clear of the table
+        z_world = lying[:3, :3] @ g.T_object_grasp[:3, 2]
+        assert z_world[2] < -np.cos(np.radians(plan.max_tilt_deg)) + 1e-6
+    same = GraspTarget(1, np.eye(4), standing, np.zeros((0, 3)), bar, np.array([0.0, 0.0, 1.0]))
+    assert grasps_for_rest(same, plan, P) == (standing, False)

@@ -16,7 +16,7 @@ from stages.grasping.params import GraspPlanParams
 
 
 def true_object_grasps(test_gt: Path, plan: GraspPlanParams, log: logging.Logger) -> dict[int, tuple]:
-    """{obj_id: (grasps, surface points (N, 3) m, name)} of the movable true models (BOP PLY,
+    """{obj_id: (grasps, surface points (N, 3) m, name, mesh m)} of the movable true models (BOP PLY,
     mm), planned with the model frame's +z as up (the models stand upright in their frames)."""
     import trimesh
 
@@ -35,7 +35,7 @@ def true_object_grasps(test_gt: Path, plan: GraspPlanParams, log: logging.Logger
         if result.reason:
             log.warning("oracle: %s has no grasp: %s", obj["name"], result.reason)
         points = np.asarray(trimesh.sample.sample_surface(mesh, 1500, seed=0)[0])
-        out[int(obj["obj_id"])] = (result.grasps, points, obj["name"])
+        out[int(obj["obj_id"])] = (result.grasps, points, obj["name"], mesh)
     return out
 
 
@@ -49,8 +49,8 @@ def oracle_trials(test_gt: Path, world_dir: Path, scene, test_params, plan: Gras
 
     def targets_of(k: int) -> list[GraspTarget]:
         return [GraspTarget(int(o["obj_id"]), np.asarray(o["T_world_object"]), models[int(o["obj_id"])][0],
-                            models[int(o["obj_id"])][1])
+                            models[int(o["obj_id"])][1], models[int(o["obj_id"])][3], np.array([0.0, 0.0, 1.0]))
                 for o in scenes.get(k, {}).get("objects", []) if int(o["obj_id"]) in models]
 
-    trials, truth = grasp_test_scenes(world_dir, scene, test_params, targets_of, p, workdir, progress, log)
+    trials, truth = grasp_test_scenes(world_dir, scene, test_params, targets_of, p, plan, workdir, progress, log)
     return trials, truth, {k: v[2] for k, v in models.items()}

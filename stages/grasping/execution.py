@@ -4,8 +4,11 @@ and that the arm reaches, then approach, close, lift and hold.
 
 T_world_grasp = T_world_cam . T_cam_object . T_object_grasp (the paper's
 T_gb = T_go . T_oc . T_cb, with the camera's pose in the world from the recording or from
-``calibrate``). The gripper is symmetric about its approach axis, so each grasp is tried as
-planned and turned half a turn about it, whichever the arm reaches.
+``calibrate``). A planned grasp is a contact pair with an approach chosen for the object's
+rest when it was planned; the object may rest otherwise now, so the approach about the same
+closing axis is chosen again, most downward in the world first, clear of the object itself,
+the table and the other objects. The gripper is symmetric about its approach axis, so each
+is tried also turned half a turn about it, whichever the arm reaches.
 
 Units: metres, seconds; tilts in degrees.
 """
@@ -19,8 +22,8 @@ from typing import Callable
 import numpy as np
 
 from pipeline.params import param, positive
-from stages.grasping.gripper import ParallelJawGripper, points_inside
-from stages.grasping.planner import Grasp
+from stages.grasping.gripper import ParallelJawGripper, load_wsg50, points_inside
+from stages.grasping.planner import Grasp, approach_frames
 
 HALF_TURN_Z = np.diag([-1.0, -1.0, 1.0, 1.0])  # the same grasp, the fingers swapped
 
@@ -50,6 +53,10 @@ class GraspParams:
     collision_margin_m: float = param(0.003, ge=0)  # the hulls grown by this against the other objects
     obstacle_points: int = positive(1500)  # surface points per other object checked
     candidates: int = positive(20)  # grasps of the object tried, best first
+    approaches: int = positive(24)  # approach directions tried about each grasp's closing axis (and the most downward)
+    # an object resting turned more than this (deg) from the rest its grasps were planned for
+    # gets them planned again for its rest (its pads would reach under the table otherwise)
+    replan_deg: float = param(20.0, ge=0, le=180)
     min_holding_gap_m: float = param(0.004, ge=0)  # pads further apart than this after the hold: holding
 
 
@@ -63,42 +70,89 @@ class GraspTarget:
     T_world_object: np.ndarray
     grasps: list[Grasp]
     points: np.ndarray
+    mesh: object = None  # its mesh (object frame), to plan again for another rest
+    planned_up: np.ndarray | None = None  # the world's up in the object frame the grasps were planned for
+
+    def up_now(self) -> np.ndarray:
+        """(3,) the world's up in the object frame at ``T_world_object``."""
+        return self.T_world_object[:3, :3].T @ np.array([0.0, 0.0, 1.0])
+
+    def rest_change_deg(self) -> float:
+        """How far (deg) the object's rest is turned from the one its grasps were planned for."""
+        if self.planned_up is None:
+            return 0.0
+        u = np.asarray(self.planned_up, dtype=np.float64)
+        return float(np.degrees(np.arccos(np.clip(u @ self.up_now() / np.linalg.norm(u), -1.0, 1.0))))
+
+
+def grasps_for_rest(target: GraspTarget, plan_params, p: "GraspParams") -> tuple[list[Grasp], bool]:
+    """The target's grasps for the rest it is in: as planned, or, where the rest is turned
+    more than ``replan_deg`` from the planned one and its mesh is there, planned again
+    (``stages.grasping.planner``, ``plan_params``) with the world's up at its pose. -> (grasps, replanned)."""
+    from stages.grasping.planner import plan_grasps
+
+    if target.mesh is None or target.rest_change_deg() <= p.replan_deg:
+        return target.grasps, False
+    plan = plan_grasps(target.mesh, target.up_now(), load_wsg50(plan_params.stroke_m), plan_params)
+    return plan.grasps, True
 
 
 def gripper_clear(T_world_grasp: np.ndarray, open_m: float, gripper: ParallelJawGripper, obstacles: np.ndarray,
-                  p: GraspParams) -> str | None:
+                  p: GraspParams, own: np.ndarray | None = None) -> str | None:
     """Why the gripper at ``T_world_grasp`` (4, 4), pads ``open_m`` apart, swept along its
-    approach, is not clear (None if it is): too tilted, below the table, or holding one of
-    ``obstacles`` (N, 3) world points."""
+    approach, is not clear (None if it is): too tilted, below the table, holding one of
+    ``obstacles`` (N, 3) world points (the other objects) or of ``own`` (M, 3) (the object's
+    own surface, world frame)."""
     z = T_world_grasp[:3, 2]
     tilt = float(np.degrees(np.arccos(np.clip(-z[2], -1.0, 1.0))))
-    if tilt > p.max_tilt_deg:
+    if tilt > p.max_tilt_deg + 1e-6:
         return "approach too tilted"
     R, t = T_world_grasp[:3, :3], T_world_grasp[:3, 3]
     lowest = min(float((v @ R.T + t)[:, 2].min()) for v in gripper.part_vertices(open_m))
     if lowest < p.table_clearance_m:
         return "gripper below the table"
-    if len(obstacles):
-        local = (obstacles - t) @ R
-        if points_inside(local, gripper.halfspaces(open_m, p.approach_m), p.collision_margin_m).any():
-            return "collides with another object"
+    hulls = None
+    for points, what in ((own, "collides with the object"), (obstacles, "collides with another object")):
+        if points is not None and len(points):
+            hulls = gripper.halfspaces(open_m, p.approach_m) if hulls is None else hulls
+            if points_inside((points - t) @ R, hulls, p.collision_margin_m).any():
+                return what
     return None
 
 
+def world_approaches(grasp: Grasp, T_world_object: np.ndarray, p: GraspParams) -> list[np.ndarray]:
+    """(4, 4) T_world_grasp candidates of ``grasp``'s contact pair at ``T_world_object``: its
+    closing axis with ``approaches`` directions about it (and the most downward), those within
+    ``max_tilt_deg`` of the world's down, most downward first, each also turned half a turn
+    about its approach. The object may rest otherwise than when it was planned, so the
+    approach is chosen again for the world it is in."""
+    down = T_world_object[:3, :3].T @ np.array([0.0, 0.0, -1.0])
+    out = []
+    for F in approach_frames(grasp.T_object_grasp[:3, 0], down, p.approaches, p.max_tilt_deg):
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = F, grasp.T_object_grasp[:3, 3]
+        out += [T_world_object @ T, T_world_object @ T @ HALF_TURN_Z]
+    return out
+
+
 def choose_grasp(grasps: list[Grasp], T_world_object: np.ndarray, gripper: ParallelJawGripper,
-                 obstacles: np.ndarray, reach: Callable[[np.ndarray], tuple[bool, str]],
-                 p: GraspParams) -> tuple[Grasp | None, np.ndarray | None, str | None, dict]:
-    """The first of ``grasps`` (best first, at most ``candidates``) that is clear
-    (:func:`gripper_clear`) and whose approach start and grasp pose ``reach(T_world_tool)``
+                 obstacles: np.ndarray, reach: Callable[[np.ndarray], tuple[bool, str]], p: GraspParams,
+                 own: np.ndarray | None = None) -> tuple[Grasp | None, np.ndarray | None, str | None, dict]:
+    """The first of ``grasps`` (best first, at most ``candidates``) with an approach
+    (:func:`world_approaches`) that is clear (:func:`gripper_clear`; ``own`` (M, 3) the object's
+    surface points in its own frame) and whose start and grasp pose ``reach(T_world_tool)``
     accepts. -> (grasp, T_world_grasp, None, rejections) or (None, None, the commonest
     rejection, rejections)."""
     why: Counter = Counter()
     if not grasps:
         return None, None, "no grasp planned", {}
+    own_world = None if own is None else own @ T_world_object[:3, :3].T + T_world_object[:3, 3]
     for g in grasps[: p.candidates]:
-        for turn in (np.eye(4), HALF_TURN_Z):
-            T = T_world_object @ g.T_object_grasp @ turn
-            reason = gripper_clear(T, g.open_m, gripper, obstacles, p)
+        candidates = world_approaches(g, T_world_object, p)
+        if not candidates:
+            why["approach too tilted"] += 1
+        for T in candidates:
+            reason = gripper_clear(T, g.open_m, gripper, obstacles, p, own_world)
             if reason is None:
                 ok, msg = reach(approach_start(T, p.approach_m))
                 ok2, msg2 = reach(T) if ok else (False, msg)

@@ -28,7 +28,7 @@ from stages.grasping.gripper import ParallelJawGripper
 from stages.grasping.params import GraspPlanParams
 
 
-@dataclass
+@dataclass(eq=False)  # compared by identity: its arrays have no single truth value
 class Grasp:
     """``T_object_grasp`` (4, 4) the grasp frame G (``stages.grasping.gripper``) in the object
     frame; ``width_m`` the contacts' distance, ``open_m`` the pads' gap on approach, ``quality``

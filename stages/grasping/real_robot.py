@@ -10,12 +10,12 @@ from typing import Callable
 
 import numpy as np
 
-from stages.grasping.execution import GraspParams, GraspTarget, choose_grasp, execute_grasp
+from stages.grasping.execution import GraspParams, GraspTarget, choose_grasp, execute_grasp, grasps_for_rest
 from stages.grasping.gripper import PAD_CENTRE_Z_M, load_wsg50
 
 
 def dry_run_trials(targets: dict[int, list[GraspTarget]], robot, T_world_base: np.ndarray, p: GraspParams,
-                   progress: Callable, log: logging.Logger) -> list[dict]:
+                   plan_params, progress: Callable, log: logging.Logger) -> list[dict]:
     """For each scene's targets, the grasp the dry-run UR5 (``robot``: ``scene.robot``'s
     params) would execute and every command it would send. -> trials as ``grasp`` writes them
     (``holding`` unknown: None)."""
@@ -39,8 +39,9 @@ def dry_run_trials(targets: dict[int, list[GraspTarget]], robot, T_world_base: n
                 others = [t for t in targets[k] if t.obj_id != target.obj_id]
                 obstacles = (np.vstack([t.points @ t.T_world_object[:3, :3].T + t.T_world_object[:3, 3]
                                         for t in others]) if others else np.zeros((0, 3)))
-                grasp, T, reason, why = choose_grasp(target.grasps, target.T_world_object, load_wsg50(), obstacles,
-                                                     lambda T_w: arm.can_reach(T_base_world @ T_w), p)
+                grasps, _ = grasps_for_rest(target, plan_params, p)
+                grasp, T, reason, why = choose_grasp(grasps, target.T_world_object, load_wsg50(), obstacles,
+                                                     lambda T_w: arm.can_reach(T_base_world @ T_w), p, target.points)
                 trial = {"scene_id": k, "obj_id": target.obj_id, "reason": reason, "rejections": why,
                          "executed": grasp is not None, "holding": None}
                 if grasp is not None:

@@ -26,22 +26,24 @@ def image_cameras(recording: Path) -> dict[tuple[int, int], np.ndarray]:
     return out
 
 
-def surface_points(meshes_dir: Path, count: int) -> dict[int, np.ndarray]:
-    """{obj_id: (count, 3) surface points in the object frame} of ``object_<id>.ply`` (obj_id = id + 1)."""
+def object_models(meshes_dir: Path, count: int) -> dict[int, tuple]:
+    """{obj_id: (mesh, (count, 3) surface points)} of ``object_<id>.ply`` (object frame, m;
+    obj_id = id + 1)."""
     import trimesh
 
     from stages.memorization.synthetic_set import load_meshes
 
-    return {oid + 1: np.asarray(trimesh.sample.sample_surface(m, count, seed=0)[0])
+    return {oid + 1: (m, np.asarray(trimesh.sample.sample_surface(m, count, seed=0)[0]))
             for oid, m in load_meshes(meshes_dir).items()}
 
 
-def estimated_targets(poses_json: Path, cameras: dict, grasps_dir: Path, points: dict[int, np.ndarray],
+def estimated_targets(poses_json: Path, cameras: dict, grasps_dir: Path, models: dict[int, tuple],
                       view: int, T_world_cam_view: np.ndarray | None = None) -> dict[int, list[GraspTarget]]:
     """{scene_id: targets} from ``estimate_pose``'s ``poses.json``: image ``view`` of each scene,
     each found object at T_world_cam . T_cam_object (after ICP), T_world_cam from ``cameras``
     (:func:`image_cameras`) or ``T_world_cam_view`` where given (a calibrated camera), with
-    ``grasps_dir/object_<obj_id - 1>.json``'s grasps (none where it has no grasp set)."""
+    ``grasps_dir/object_<obj_id - 1>.json``'s grasps (none where it has no grasp set) and the
+    up they were planned for, and its mesh and points from ``models`` (:func:`object_models`)."""
     data = json.loads(Path(poses_json).read_text())
     out: dict[int, list[GraspTarget]] = {}
     for im in data["images"]:
@@ -55,8 +57,10 @@ def estimated_targets(poses_json: Path, cameras: dict, grasps_dir: Path, points:
         for found in im["objects"]:
             obj_id = int(found["obj_id"])
             path = Path(grasps_dir) / f"object_{obj_id - 1}.json"
-            grasps = load_grasps(path)[0] if path.is_file() else []
+            grasps, record = load_grasps(path) if path.is_file() else ([], {})
+            mesh, points = models.get(obj_id, (None, np.zeros((0, 3))))
+            up = np.asarray(record["up"], dtype=np.float64) if "up" in record else None
             targets.append(GraspTarget(obj_id, T_world_cam @ np.asarray(found["T_cam_object_icp"], dtype=np.float64),
-                                       grasps, points.get(obj_id, np.zeros((0, 3)))))
+                                       grasps, points, mesh, up))
         out[k] = targets
     return out

@@ -14,7 +14,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from stages.grasping.execution import GraspParams, GraspTarget, choose_grasp, execute_grasp
+from stages.grasping.execution import GraspParams, GraspTarget, choose_grasp, execute_grasp, grasps_for_rest
 from stages.grasping.gripper import load_wsg50
 
 
@@ -28,7 +28,8 @@ def _obstacles(targets: list[GraspTarget], skip: int) -> np.ndarray:
     return np.vstack(pts) if pts else np.zeros((0, 3))
 
 
-def _trial(world, arm, gripper, target: GraspTarget, others: np.ndarray, p: GraspParams, ready_q: np.ndarray) -> dict:
+def _trial(world, arm, gripper, target: GraspTarget, others: np.ndarray, p: GraspParams, ready_q: np.ndarray,
+           plan_params) -> dict:
     """One target's trial from the current state: the choice, the execution, the commands."""
     from stages.geometry.transforms import invert
 
@@ -37,25 +38,28 @@ def _trial(world, arm, gripper, target: GraspTarget, others: np.ndarray, p: Gras
     def reach(T_world_tool):
         return arm.can_reach(T_base_world @ T_world_tool, ready_q)
 
-    grasp, T_world_grasp, reason, rejections = choose_grasp(target.grasps, target.T_world_object, load_wsg50(),
-                                                            others, reach, p)
+    grasps, replanned = grasps_for_rest(target, plan_params, p)
+    grasp, T_world_grasp, reason, rejections = choose_grasp(grasps, target.T_world_object, load_wsg50(), others,
+                                                            reach, p, target.points)
     out: dict[str, Any] = {"obj_id": target.obj_id, "T_world_object": np.round(target.T_world_object, 6).tolist(),
+                           "rest_change_deg": round(target.rest_change_deg(), 2), "replanned": replanned,
                            "rejections": rejections, "reason": reason}
     if grasp is None:
         return {**out, "executed": False, "holding": False}
     commands: list = []
     t0 = world.time_s
     result = execute_grasp(arm, gripper, T_base_world @ T_world_grasp, grasp.open_m, p, world.settle, commands)
-    return {**out, **result, "executed": True, "grasp_rank": target.grasps.index(grasp),
+    return {**out, **result, "executed": True, "grasp_rank": grasps.index(grasp),
             "quality": grasp.quality, "T_world_grasp": np.round(T_world_grasp, 6).tolist(),
             "commands": [{"what": w, "T_base_tool": np.round(T, 6).tolist()} for w, T in commands],
             "sim_s": round(world.time_s - t0, 3)}
 
 
 def grasp_test_scenes(world_dir: Path, scene, test_params, targets_of: Callable[[int], list[GraspTarget]],
-                      p: GraspParams, workdir: Path, progress: Callable[..., Any],
+                      p: GraspParams, plan_params, workdir: Path, progress: Callable[..., Any],
                       log: logging.Logger) -> tuple[list[dict], list[dict]]:
-    """Trials in every test scene (the first ``p.scenes``, 0 all) for ``targets_of(scene_id)``.
+    """Trials in every test scene (the first ``p.scenes``, 0 all) for ``targets_of(scene_id)``
+    (``plan_params``: ``grasp_plan``'s, for an object whose rest needs its grasps planned again).
     -> (trials: what the robot chose, did and sensed; truth: the simulator's poses of the
     scene's objects before and after each trial, by trial index)."""
     import json
@@ -86,7 +90,7 @@ def grasp_test_scenes(world_dir: Path, scene, test_params, targets_of: Callable[
                 before = _poses(world, desc, settled.present)
                 t0 = time.monotonic()
                 trial = _trial(world, arm, gripper, target, _obstacles(targets, target.obj_id), p,
-                               np.asarray(scene.robot.ready_q, dtype=float))
+                               np.asarray(scene.robot.ready_q, dtype=float), plan_params)
                 trials.append({"scene_id": k, **trial, "wall_s": round(time.monotonic() - t0, 2)})
                 truth.append({"trial": len(trials) - 1, "scene_id": k, "obj_id": target.obj_id, "before": before,
                               "after": _poses(world, desc, settled.present)})
