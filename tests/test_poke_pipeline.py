@@ -392,7 +392,7 @@ def test_the_tiny_box_is_grasped_in_the_test_scenes_and_scored_beside_the_oracle
     dry_trials = json.loads((Path(shown["path"]) / "trials" / "trials.json").read_text())["trials"]
     assert [t["obj_id"] for t in dry_trials] == [t["obj_id"] for t in trials]
     for t in (t for t in dry_trials if t["executed"]):
-        assert [c["cmd"] for c in t["arm_commands"]] == ["moveL"] * 3
+        assert [c["cmd"] for c in t["arm_commands"]] == ["moveL"] * 4  # above, approach start, grasp, lift
         assert [c["cmd"] for c in t["gripper_commands"]] == ["open", "close"]
         for c in t["arm_commands"]:
             assert all(lo <= x <= hi for x, lo, hi in zip(c["pose"][:3], r.workspace_min, r.workspace_max))

@@ -43,6 +43,9 @@ class GraspParams:
     # straight down in the world
     max_tilt_deg: float = param(45.0, gt=0, le=90)
     approach_m: float = positive(0.10)  # the straight final approach (m), as grasp_plan checked it
+    # the arm's joint move ends this high above the table (m), over the approach start, and goes
+    # down from there in straight lines: a joint move's path is not checked against the objects
+    safe_height_m: float = positive(0.30)
     approach_speed: float = positive(0.05)  # m/s
     lift_m: float = positive(0.15)  # the issue's 15 cm
     lift_speed: float = positive(0.10)  # m/s
@@ -154,13 +157,26 @@ def choose_grasp(grasps: list[Grasp], T_world_object: np.ndarray, gripper: Paral
         for T in candidates:
             reason = gripper_clear(T, g.open_m, gripper, obstacles, p, own_world)
             if reason is None:
-                ok, msg = reach(approach_start(T, p.approach_m))
-                ok2, msg2 = reach(T) if ok else (False, msg)
-                if ok and ok2:
+                msg = ""
+                for pose in (safe_above(approach_start(T, p.approach_m), p.safe_height_m),
+                             approach_start(T, p.approach_m), T):
+                    ok, msg = reach(pose)
+                    if not ok:
+                        break
+                else:
                     return g, T, None, dict(why)
-                reason = "out of reach: " + (msg if not ok else msg2).split(" (")[0]
+                reason = "out of reach: " + msg.split(" (")[0]
             why[reason] += 1
     return None, None, why.most_common(1)[0][0], dict(why)
+
+
+def safe_above(T: np.ndarray, height_m: float) -> np.ndarray:
+    """(4, 4) ``T`` raised straight up to at least ``height_m`` above the table (world and base
+    z agree): where the arm's joint move ends, above every object, before it goes down in
+    straight lines."""
+    out = T.copy()
+    out[2, 3] = max(float(T[2, 3]), height_m)
+    return out
 
 
 def approach_start(T_world_grasp: np.ndarray, approach_m: float) -> np.ndarray:
@@ -172,10 +188,11 @@ def approach_start(T_world_grasp: np.ndarray, approach_m: float) -> np.ndarray:
 
 def execute_grasp(arm, gripper, T_base_grasp: np.ndarray, open_m: float, p: GraspParams,
                   wait: Callable[[float], None], log: list, limits=None) -> dict:
-    """Open, move above the grasp (a joint move where the arm has inverse kinematics),
-    approach straight, close, lift ``lift_m`` straight up (base z is world z), hold ``hold_s``.
-    The moves to the approach start go at 70 % (joint) or 50 % (linear) of ``limits`` (the
-    arm's ``MotionLimits``; default ``arm.limits``). ``log`` gets each commanded tool pose. ->
+    """Open, move to ``safe_height_m`` above the approach start (a joint move where the arm has
+    inverse kinematics), down to it and on to the grasp in straight lines, close, lift
+    ``lift_m`` straight up (base z is world z), hold ``hold_s``. The moves to the approach
+    start go at 70 % (joint) or 50 % (linear) of ``limits`` (the arm's ``MotionLimits``;
+    default ``arm.limits``). ``log`` gets each commanded tool pose. ->
     {"holding": pads apart after the hold, "gap_m", "stopped": the robot error that ended it
     early, or None}."""
     from stages.robot.interface import RobotError
@@ -183,16 +200,19 @@ def execute_grasp(arm, gripper, T_base_grasp: np.ndarray, open_m: float, p: Gras
     limits = arm.limits if limits is None else limits
 
     start = approach_start(T_base_grasp, p.approach_m)
+    above = safe_above(start, p.safe_height_m)
     lift = T_base_grasp.copy()
     lift[2, 3] += p.lift_m
     try:
         gripper.open_to(open_m)
-        log.append(("above", start))
+        log.append(("above", above))
         if hasattr(arm, "inverse_kinematics"):
-            q, _, _ = arm.inverse_kinematics(start)
+            q, _, _ = arm.inverse_kinematics(above)
             arm.move_joints(q, limits.max_joint_speed * 0.7, limits.max_joint_accel * 0.7)
         else:
-            arm.move_linear(start, limits.max_linear_speed * 0.5, limits.max_linear_accel * 0.5)
+            arm.move_linear(above, limits.max_linear_speed * 0.5, limits.max_linear_accel * 0.5)
+        log.append(("approach start", start))
+        arm.move_linear(start, limits.max_linear_speed * 0.5, limits.max_linear_accel * 0.5)
         log.append(("grasp", T_base_grasp))
         arm.move_linear(T_base_grasp, p.approach_speed, 0.5)
         gripper.close(p.force_n)
