@@ -36,7 +36,8 @@ def run(ctx) -> None:
     ours = score_trials(trials, truth, scenes, {k: m.name for k, m in mapping.items()},
                         {k: m.T_recon_true for k, m in mapping.items()}, g.lift_m, p)
     o_trials, o_truth, names = oracle_trials(i["test_gt"], i["world"], ctx.params.scene, ctx.params.test_scenes,
-                                             ctx.params.grasp_plan, g, ctx.workdir, ctx.progress, ctx.log)
+                                             ctx.params.grasp_plan, g, ctx.workdir, ctx.progress, ctx.log,
+                                             i["test_recording"])
     oracle = score_trials(o_trials, o_truth, scenes, names, {k: np.eye(4) for k in names}, g.lift_m, p)
     calibration = calibration_error(i["calibration"] / "calibration.json", i["world"] / "world.json")
     out = ctx.outputs["tables"]
@@ -54,7 +55,8 @@ def run(ctx) -> None:
 STAGE = Stage(
     name="evaluate_grasp",
     run=run,
-    inputs={"trials": "grasp.trials", "grasp_gt": "grasp.gt", "test_gt": "test_scenes.gt", "world": "scene.world",
+    inputs={"trials": "grasp.trials", "grasp_gt": "grasp.gt", "test_gt": "test_scenes.gt",
+            "test_recording": "test_scenes.recording", "world": "scene.world",
             "calibration": "calibrate.calibration", "synthetic": "synthesize.synthetic", "gt": "poke.gt",
             "masks": "masks.masks", "frames": "frames.frames", "recon_poses": "reconstruct.poses"},
     params={"evaluate_grasp": GraspEvalParams, "grasp": GraspParams, "grasp_plan": GraspPlanParams,

@@ -29,7 +29,7 @@ def run(ctx) -> None:
 
     import numpy as np
 
-    from stages.grasping.targets import estimated_targets, image_cameras, object_models
+    from stages.grasping.targets import estimated_targets, image_cameras, object_models, scene_clouds
     from stages.sim.grasp_trials import grasp_test_scenes
 
     p: GraspParams = ctx.params.grasp
@@ -39,18 +39,20 @@ def run(ctx) -> None:
         if p.view != 0:
             raise ValueError("grasp.camera: calibrated is the scene camera's pose: it needs grasp.view: 0")
         T_cam = np.asarray(json.loads((i["calibration"] / "calibration.json").read_text())["T_world_cam"])
-    targets = estimated_targets(i["poses"] / "poses.json", image_cameras(i["test_recording"]), i["grasps"],
+    cameras = image_cameras(i["test_recording"])
+    targets = estimated_targets(i["poses"] / "poses.json", cameras, i["grasps"],
                                 object_models(i["meshes"], p.obstacle_points), p.view, T_cam)
+    clouds = scene_clouds(i["test_recording"], cameras, p.view, p.cloud_voxel_m, p.cloud_min_height_m, T_cam)
     if p.backend == "ur_rtde_dry_run":
         from stages.grasping.real_robot import dry_run_trials
         from stages.sim.session import robot_base_in_world
 
-        trials, truth = dry_run_trials(targets, ctx.params.scene.robot, robot_base_in_world(ctx.params.scene), p,
-                                       ctx.params.grasp_plan, ctx.progress, ctx.log), []
+        trials, truth = dry_run_trials(targets, clouds, ctx.params.scene.robot, robot_base_in_world(ctx.params.scene),
+                                       p, ctx.params.grasp_plan, ctx.progress, ctx.log), []
     else:
         trials, truth = grasp_test_scenes(i["world"], ctx.params.scene, ctx.params.test_scenes,
                                           lambda k: targets.get(k, []), p, ctx.params.grasp_plan, ctx.workdir,
-                                          ctx.progress, ctx.log)
+                                          ctx.progress, ctx.log, clouds.get)
     ctx.outputs["trials"].mkdir()
     (ctx.outputs["trials"] / "trials.json").write_text(json.dumps({"trials": trials}, indent=1))
     ctx.outputs["gt"].mkdir()

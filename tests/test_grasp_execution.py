@@ -173,3 +173,15 @@ def test_an_object_turned_onto_another_face_gets_its_grasps_planned_again_for_th
         assert z_world[2] < -np.cos(np.radians(plan.max_tilt_deg)) + 1e-6
     same = GraspTarget(1, np.eye(4), standing, np.zeros((0, 3)), bar, np.array([0.0, 0.0, 1.0]))
     assert grasps_for_rest(same, plan, P) == (standing, False)
+
+
+def test_the_camera_cloud_is_an_obstacle_but_where_it_lies_on_the_target_itself():
+    from stages.grasping.execution import GraspTarget, obstacles_for
+
+    own = np.array([[0.0, 0.0, 0.02], [0.01, 0.0, 0.02]])
+    target = GraspTarget(1, _pose(0.0), [], own)
+    other = GraspTarget(2, _pose(0.0), [], np.array([[0.1, 0.0, 0.02]]))
+    cloud = np.array([[0.5, 0.0, 0.03], [0.5, 0.2, 0.1], [0.52, 0.0, 0.02]])  # on the target, a thermos, near it
+    pts = obstacles_for(target, [target, other], cloud, 0.015)
+    assert len(pts) == 2 and np.allclose(pts[0], [0.6, 0.0, 0.02]) and np.allclose(pts[1], [0.5, 0.2, 0.1])
+    assert len(obstacles_for(target, [target], None, 0.015)) == 0

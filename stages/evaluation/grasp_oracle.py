@@ -40,8 +40,11 @@ def true_object_grasps(test_gt: Path, plan: GraspPlanParams, log: logging.Logger
 
 
 def oracle_trials(test_gt: Path, world_dir: Path, scene, test_params, plan: GraspPlanParams, p: GraspParams,
-                  workdir: Path, progress: Callable[..., Any], log: logging.Logger) -> tuple[list, list, dict]:
-    """The oracle's (trials, truth, {obj_id: name}) in every test scene ``grasp`` tries."""
+                  workdir: Path, progress: Callable[..., Any], log: logging.Logger,
+                  test_recording: Path | None = None) -> tuple[list, list, dict]:
+    """The oracle's (trials, truth, {obj_id: name}) in every test scene ``grasp`` tries, keeping
+    clear of what the camera saw in ``test_recording`` as ``grasp`` does."""
+    from stages.grasping.targets import image_cameras, scene_clouds
     from stages.sim.grasp_trials import grasp_test_scenes
 
     models = true_object_grasps(test_gt, plan, log)
@@ -52,5 +55,8 @@ def oracle_trials(test_gt: Path, world_dir: Path, scene, test_params, plan: Gras
                             models[int(o["obj_id"])][1], models[int(o["obj_id"])][3], np.array([0.0, 0.0, 1.0]))
                 for o in scenes.get(k, {}).get("objects", []) if int(o["obj_id"]) in models]
 
-    trials, truth = grasp_test_scenes(world_dir, scene, test_params, targets_of, p, plan, workdir, progress, log)
+    clouds = {} if test_recording is None else scene_clouds(test_recording, image_cameras(test_recording), p.view,
+                                                            p.cloud_voxel_m, p.cloud_min_height_m)
+    trials, truth = grasp_test_scenes(world_dir, scene, test_params, targets_of, p, plan, workdir, progress, log,
+                                      clouds.get)
     return trials, truth, {k: v[2] for k, v in models.items()}

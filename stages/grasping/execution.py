@@ -55,6 +55,12 @@ class GraspParams:
     table_clearance_m: float = param(0.005, ge=0)  # the gripper's lowest point above the table (world z = 0)
     collision_margin_m: float = param(0.003, ge=0)  # the hulls grown by this against the other objects
     obstacle_points: int = positive(1500)  # surface points per other object checked
+    # the test image's depth as obstacles too (whatever nobody modelled: a fixed object), one
+    # point per cube of this side (m), those above the table by more than cloud_min_height_m,
+    # less those within cloud_own_radius_m of the target's own surface (its pose's error, the pads' clearance)
+    cloud_voxel_m: float = positive(0.005)
+    cloud_min_height_m: float = param(0.005, ge=0)
+    cloud_own_radius_m: float = positive(0.02)
     candidates: int = positive(20)  # grasps of the object tried, best first
     approaches: int = positive(24)  # approach directions tried about each grasp's closing axis (and the most downward)
     # an object resting turned more than this (deg) from the rest its grasps were planned for
@@ -98,6 +104,22 @@ def grasps_for_rest(target: GraspTarget, plan_params, p: "GraspParams") -> tuple
         return target.grasps, False
     plan = plan_grasps(target.mesh, target.up_now(), load_wsg50(plan_params.stroke_m), plan_params)
     return plan.grasps, True
+
+
+def obstacles_for(target: GraspTarget, targets: list[GraspTarget], cloud: np.ndarray | None,
+                  own_radius_m: float) -> np.ndarray:
+    """(N, 3) world points the gripper must keep clear of when grasping ``target``: the other
+    targets' surfaces at their poses and the scene's ``cloud`` (what the camera saw), less the
+    cloud's points within ``own_radius_m`` of the target's own surface at its estimated pose."""
+    from scipy.spatial import cKDTree
+
+    pts = [t.points @ t.T_world_object[:3, :3].T + t.T_world_object[:3, 3]
+           for t in targets if t.obj_id != target.obj_id]
+    if cloud is not None and len(cloud):
+        own = target.points @ target.T_world_object[:3, :3].T + target.T_world_object[:3, 3]
+        far = cKDTree(own).query(cloud, distance_upper_bound=own_radius_m)[0] > own_radius_m if len(own) else None
+        pts.append(cloud if far is None else cloud[far])
+    return np.vstack(pts) if pts else np.zeros((0, 3))
 
 
 def gripper_clear(T_world_grasp: np.ndarray, open_m: float, gripper: ParallelJawGripper, obstacles: np.ndarray,

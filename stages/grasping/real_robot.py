@@ -10,14 +10,17 @@ from typing import Callable
 
 import numpy as np
 
-from stages.grasping.execution import GraspParams, GraspTarget, choose_grasp, execute_grasp, grasps_for_rest
+from stages.grasping.execution import (GraspParams, GraspTarget, choose_grasp, execute_grasp, grasps_for_rest,
+                                       obstacles_for)
 from stages.grasping.gripper import PAD_CENTRE_Z_M, load_wsg50
 
 
-def dry_run_trials(targets: dict[int, list[GraspTarget]], robot, T_world_base: np.ndarray, p: GraspParams,
-                   plan_params, progress: Callable, log: logging.Logger) -> list[dict]:
-    """For each scene's targets, the grasp the dry-run UR5 (``robot``: ``scene.robot``'s
-    params) would execute and every command it would send. -> trials as ``grasp`` writes them
+def dry_run_trials(targets: dict[int, list[GraspTarget]], clouds: dict[int, np.ndarray], robot,
+                   T_world_base: np.ndarray, p: GraspParams, plan_params, progress: Callable,
+                   log: logging.Logger) -> list[dict]:
+    """For each scene's targets (``clouds``: what the camera saw there), the grasp the dry-run
+    UR5 (``robot``: ``scene.robot``'s params) would execute and every command it would send.
+    -> trials as ``grasp`` writes them
     (``holding`` unknown: None)."""
     from stages.geometry.transforms import invert
     from stages.robot.dry_run_gripper import DryRunGripper
@@ -36,9 +39,7 @@ def dry_run_trials(targets: dict[int, list[GraspTarget]], robot, T_world_base: n
                                                    robot.max_joint_speed, robot.max_joint_accel))
             with URRtdeArm(cfg) as arm:
                 gripper = DryRunGripper(load_wsg50().stroke_m)
-                others = [t for t in targets[k] if t.obj_id != target.obj_id]
-                obstacles = (np.vstack([t.points @ t.T_world_object[:3, :3].T + t.T_world_object[:3, 3]
-                                        for t in others]) if others else np.zeros((0, 3)))
+                obstacles = obstacles_for(target, targets[k], clouds.get(k), p.cloud_own_radius_m)
                 grasps, _ = grasps_for_rest(target, plan_params, p)
                 grasp, T, reason, why = choose_grasp(grasps, target.T_world_object, load_wsg50(), obstacles,
                                                      lambda T_w: arm.can_reach(T_base_world @ T_w), p, target.points)

@@ -26,6 +26,30 @@ def image_cameras(recording: Path) -> dict[tuple[int, int], np.ndarray]:
     return out
 
 
+def scene_clouds(recording: Path, cameras: dict, view: int, voxel_m: float, min_height_m: float,
+                 T_world_cam_view: np.ndarray | None = None) -> dict[int, np.ndarray]:
+    """{scene_id: (N, 3) world points}: test image ``view`` of each scene back-projected from its
+    depth with its camera pose (``cameras``, or ``T_world_cam_view``), those more than
+    ``min_height_m`` above the table (world z = 0), one per ``voxel_m`` cube. Everything the
+    camera saw, the objects nobody modelled (a fixed one) included."""
+    from stages.geometry.camera import PinholeCamera
+    from stages.recording.reader import Recording
+
+    rec = Recording(recording)
+    ids = [(int(e["scene_id"]), int(e["im_id"])) for e in rec.poke_events() if e.get("event") == "test_image"]
+    frames = [i for i, (_, im) in enumerate(ids) if im == view]
+    out = {}
+    for frame in rec.frames(frames):
+        k = ids[frame.index][0]
+        T = cameras[(k, view)] if T_world_cam_view is None else T_world_cam_view
+        depth = frame.depth
+        pts, _ = PinholeCamera(frame.K, depth.shape[1], depth.shape[0]).backproject(depth)
+        world = pts @ T[:3, :3].T + T[:3, 3]
+        world = world[world[:, 2] > min_height_m]
+        out[k] = np.unique(np.floor(world / voxel_m), axis=0) * voxel_m + voxel_m / 2
+    return out
+
+
 def object_models(meshes_dir: Path, count: int) -> dict[int, tuple]:
     """{obj_id: (mesh, (count, 3) surface points)} of ``object_<id>.ply`` (object frame, m;
     obj_id = id + 1)."""

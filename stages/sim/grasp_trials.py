@@ -14,18 +14,14 @@ from typing import Any, Callable
 
 import numpy as np
 
-from stages.grasping.execution import GraspParams, GraspTarget, choose_grasp, execute_grasp, grasps_for_rest
+from stages.grasping.execution import (GraspParams, GraspTarget, choose_grasp, execute_grasp, grasps_for_rest,
+                                       obstacles_for)
 from stages.grasping.gripper import load_wsg50
 
 
 def _poses(world, desc: dict, present: list[int]) -> dict[str, list]:
     return {desc["objects"][i]["name"]: np.round(world.object_pose(desc["objects"][i]["name"]), 6).tolist()
             for i in present}
-
-
-def _obstacles(targets: list[GraspTarget], skip: int) -> np.ndarray:
-    pts = [t.points @ t.T_world_object[:3, :3].T + t.T_world_object[:3, 3] for t in targets if t.obj_id != skip]
-    return np.vstack(pts) if pts else np.zeros((0, 3))
 
 
 def _trial(world, arm, gripper, target: GraspTarget, others: np.ndarray, p: GraspParams, ready_q: np.ndarray,
@@ -57,9 +53,11 @@ def _trial(world, arm, gripper, target: GraspTarget, others: np.ndarray, p: Gras
 
 def grasp_test_scenes(world_dir: Path, scene, test_params, targets_of: Callable[[int], list[GraspTarget]],
                       p: GraspParams, plan_params, workdir: Path, progress: Callable[..., Any],
-                      log: logging.Logger) -> tuple[list[dict], list[dict]]:
+                      log: logging.Logger, cloud_of: Callable[[int], np.ndarray] | None = None
+                      ) -> tuple[list[dict], list[dict]]:
     """Trials in every test scene (the first ``p.scenes``, 0 all) for ``targets_of(scene_id)``
-    (``plan_params``: ``grasp_plan``'s, for an object whose rest needs its grasps planned again).
+    (``plan_params``: ``grasp_plan``'s, for an object whose rest needs its grasps planned again;
+    ``cloud_of(scene_id)``: what the camera saw there, kept clear of but for the target itself).
     -> (trials: what the robot chose, did and sensed; truth: the simulator's poses of the
     scene's objects before and after each trial, by trial index)."""
     import json
@@ -89,7 +87,8 @@ def grasp_test_scenes(world_dir: Path, scene, test_params, targets_of: Callable[
                 world.p.restoreState(state, physicsClientId=world.cid)
                 before = _poses(world, desc, settled.present)
                 t0 = time.monotonic()
-                trial = _trial(world, arm, gripper, target, _obstacles(targets, target.obj_id), p,
+                others = obstacles_for(target, targets, cloud_of(k) if cloud_of else None, p.cloud_own_radius_m)
+                trial = _trial(world, arm, gripper, target, others, p,
                                np.asarray(scene.robot.ready_q, dtype=float), plan_params)
                 trials.append({"scene_id": k, **trial, "wall_s": round(time.monotonic() - t0, 2)})
                 truth.append({"trial": len(trials) - 1, "scene_id": k, "obj_id": target.obj_id, "before": before,
