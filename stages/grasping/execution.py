@@ -22,6 +22,7 @@ from typing import Callable
 import numpy as np
 
 from pipeline.params import param, positive
+from stages.geometry.transforms import transform_points
 from stages.grasping.gripper import ParallelJawGripper, load_wsg50, points_inside
 from stages.grasping.planner import Grasp, approach_frames
 
@@ -113,10 +114,9 @@ def obstacles_for(target: GraspTarget, targets: list[GraspTarget], cloud: np.nda
     cloud's points within ``own_radius_m`` of the target's own surface at its estimated pose."""
     from scipy.spatial import cKDTree
 
-    pts = [t.points @ t.T_world_object[:3, :3].T + t.T_world_object[:3, 3]
-           for t in targets if t.obj_id != target.obj_id]
+    pts = [transform_points(t.T_world_object, t.points) for t in targets if t.obj_id != target.obj_id]
     if cloud is not None and len(cloud):
-        own = target.points @ target.T_world_object[:3, :3].T + target.T_world_object[:3, 3]
+        own = transform_points(target.T_world_object, target.points)
         far = cKDTree(own).query(cloud, distance_upper_bound=own_radius_m)[0] > own_radius_m if len(own) else None
         pts.append(cloud if far is None else cloud[far])
     return np.vstack(pts) if pts else np.zeros((0, 3))
@@ -171,7 +171,7 @@ def choose_grasp(grasps: list[Grasp], T_world_object: np.ndarray, gripper: Paral
     why: Counter = Counter()
     if not grasps:
         return None, None, "no grasp planned", {}
-    own_world = None if own is None else own @ T_world_object[:3, :3].T + T_world_object[:3, 3]
+    own_world = None if own is None else transform_points(T_world_object, own)
     for g in grasps[: p.candidates]:
         candidates = world_approaches(g, T_world_object, p)
         if not candidates:

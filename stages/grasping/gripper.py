@@ -15,7 +15,8 @@ equations. Units: metres.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -31,7 +32,6 @@ PAD_CENTRE_Z_M = 0.143
 FINGER_CUT_Z_M = 0.1225  # W height between the finger's slanted root and its straight pad
 STROKE_M = 0.110  # the WSG 50-110's stroke: the widest gap between the pads
 MAX_OPEN_M = 0.124  # the widest the model's finger joints open (their SDF limit: 10 mm outwards each)
-PAD_HALF_WIDTH_M = 0.010  # the pad's half extent across the closing axis (y), from its mesh
 
 
 def wsg50_mesh_dir() -> Path:
@@ -62,7 +62,7 @@ class ParallelJawGripper:
     parts: list[GripperPart]
     ref_gap_m: float
     stroke_m: float
-    pad_half_width_m: float
+    _reference_hulls: dict = field(default_factory=dict, repr=False)  # sweep -> the hulls at the reference gap
 
     def shift_m(self, part: GripperPart, gap_m: float) -> np.ndarray:
         """(3,) the move of ``part`` from the reference gap to ``gap_m``."""
@@ -79,11 +79,17 @@ class ParallelJawGripper:
         return out
 
     def halfspaces(self, gap_m: float, sweep_m: float = 0.0) -> list[np.ndarray]:
-        """Each part's convex hull as (F, 4) rows (n, d): a point x is inside when n.x + d <= 0
-        for every row (n unit)."""
+        """Each part's convex hull (swept ``sweep_m`` back, see :meth:`part_vertices`) as (F, 4)
+        rows (n, d): a point x is inside when n.x + d <= 0 for every row (n unit). The hulls
+        are computed once per sweep at the reference gap; another gap only moves each finger's
+        hull along x, (n, d) -> (n, d - n.s)."""
         from scipy.spatial import ConvexHull
 
-        return [ConvexHull(v).equations for v in self.part_vertices(gap_m, sweep_m)]
+        key = float(sweep_m)
+        if key not in self._reference_hulls:
+            self._reference_hulls[key] = [ConvexHull(v).equations for v in self.part_vertices(self.ref_gap_m, key)]
+        return [np.column_stack([eq[:, :3], eq[:, 3] - eq[:, :3] @ self.shift_m(part, gap_m)])
+                for eq, part in zip(self._reference_hulls[key], self.parts)]
 
     def meshes(self, gap_m: float) -> list:
         """The parts' meshes (trimesh, G) with the pads ``gap_m`` apart, for pictures."""
@@ -113,9 +119,11 @@ def _pieces(mesh, cut_z: float | None) -> list:
     return [mesh.submesh([np.flatnonzero(side)], append=True) for side in (below, ~below) if side.any()]
 
 
+@lru_cache(maxsize=4)
 def load_wsg50(stroke_m: float = STROKE_M) -> ParallelJawGripper:
     """The WSG 50-110 from pybullet_data's meshes, in G (see the module's docstring), the
-    reference gap that of the SDF's finger joints at zero."""
+    reference gap that of the SDF's finger joints at zero. Loaded once per stroke and shared:
+    treat it as read-only."""
     import trimesh
 
     if not 0.0 < stroke_m <= MAX_OPEN_M:
@@ -141,5 +149,4 @@ def load_wsg50(stroke_m: float = STROKE_M) -> ParallelJawGripper:
                 m.invert()
             m.apply_translation(to_g)
             parts.append(GripperPart(f"{label}_{name}", np.asarray(m.convex_hull.vertices), side, m))
-    return ParallelJawGripper(parts=parts, ref_gap_m=ref_gap, stroke_m=float(stroke_m),
-                              pad_half_width_m=PAD_HALF_WIDTH_M)
+    return ParallelJawGripper(parts=parts, ref_gap_m=ref_gap, stroke_m=float(stroke_m))

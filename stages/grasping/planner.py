@@ -18,13 +18,13 @@ Units: metres; angles in degrees in the output.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
 from stages.grasping.antipodal import antipodal_pairs, narrowest_width_m
 from stages.grasping.grasp_quality import mass_centre, pair_qualities
-from stages.grasping.gripper import ParallelJawGripper
+from stages.grasping.gripper import ParallelJawGripper, points_inside
 from stages.grasping.params import GraspPlanParams
 
 
@@ -58,7 +58,6 @@ class GraspPlan:
     table_height_m: float
     reason: str | None = None
     pairs_tried: int = 0
-    extra: dict = field(default_factory=dict)
 
 
 def approach_frames(axis: np.ndarray, down: np.ndarray, count: int, max_tilt_deg: float) -> np.ndarray:
@@ -82,11 +81,6 @@ def approach_frames(axis: np.ndarray, down: np.ndarray, count: int, max_tilt_deg
     return np.stack([x, np.cross(z, x), z], axis=2)
 
 
-def _shifted(halfspaces: list[np.ndarray], shifts: list[np.ndarray]) -> list[np.ndarray]:
-    """The hulls' equations moved by ``shifts`` (each (3,)): (n, d) -> (n, d - n.s)."""
-    return [np.column_stack([eq[:, :3], eq[:, 3] - eq[:, :3] @ s]) for eq, s in zip(halfspaces, shifts)]
-
-
 class _Checker:
     """The gripper against one object: its surface points and the table, in the object frame."""
 
@@ -97,26 +91,17 @@ class _Checker:
         pts, _ = trimesh.sample.sample_surface(mesh, int(p.collision_points), seed=int(p.seed) + 1)
         self.points = np.vstack([pts, np.asarray(mesh.vertices)[:: max(1, len(mesh.vertices) // 500)]])
         self.table_height = float((np.asarray(mesh.vertices) @ up).min())
-        self.swept = gripper.halfspaces(gripper.ref_gap_m, p.approach_m)
-        self.final = gripper.part_vertices(gripper.ref_gap_m)
 
     def first_free(self, frames: np.ndarray, centre: np.ndarray, open_m: float) -> int:
         """The index of the first of ``frames`` (K, 3, 3) at which the gripper, centred at
         ``centre`` (3,) with the pads ``open_m`` apart, is clear of the object and the table; -1 if none."""
-        shifts = [self.gripper.shift_m(part, open_m) for part in self.gripper.parts]
-        halfspaces = _shifted(self.swept, shifts)
-        final = np.vstack([v + s for v, s in zip(self.final, shifts)])
+        halfspaces = self.gripper.halfspaces(open_m, self.p.approach_m)
+        final = np.vstack(self.gripper.part_vertices(open_m))
         for k, R in enumerate(frames):
             lowest = float((final @ R.T @ self.up).min()) + float(centre @ self.up)
             if lowest < self.table_height + self.p.table_clearance_m:
                 continue
-            local = (self.points - centre) @ R
-            inside = np.zeros(len(local), dtype=bool)
-            for eq in halfspaces:
-                inside |= np.all(local @ eq[:, :3].T + eq[:, 3] <= self.p.collision_margin_m, axis=1)
-                if inside.any():
-                    break
-            if not inside.any():
+            if not points_inside((self.points - centre) @ R, halfspaces, self.p.collision_margin_m).any():
                 return k
         return -1
 

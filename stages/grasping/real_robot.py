@@ -38,10 +38,11 @@ def dry_run_trials(targets: dict[int, list[GraspTarget]], clouds: dict[int, np.n
                                limits=MotionLimits(robot.max_linear_speed, robot.max_linear_accel,
                                                    robot.max_joint_speed, robot.max_joint_accel))
             with URRtdeArm(cfg) as arm:
-                gripper = DryRunGripper(load_wsg50().stroke_m)
+                model = load_wsg50(plan_params.stroke_m)
+                gripper = DryRunGripper(model.stroke_m)
                 obstacles = obstacles_for(target, targets[k], clouds.get(k), p.cloud_own_radius_m)
                 grasps, _ = grasps_for_rest(target, plan_params, p)
-                grasp, T, reason, why = choose_grasp(grasps, target.T_world_object, load_wsg50(), obstacles,
+                grasp, T, reason, why = choose_grasp(grasps, target.T_world_object, model, obstacles,
                                                      lambda T_w: arm.can_reach(T_base_world @ T_w), p, target.points)
                 trial = {"scene_id": k, "obj_id": target.obj_id, "reason": reason, "rejections": why,
                          "executed": grasp is not None, "holding": None}

@@ -33,10 +33,12 @@ def scene_clouds(recording: Path, cameras: dict, view: int, voxel_m: float, min_
     ``min_height_m`` above the table (world z = 0), one per ``voxel_m`` cube. Everything the
     camera saw, the objects nobody modelled (a fixed one) included."""
     from stages.geometry.camera import PinholeCamera
+    from stages.geometry.transforms import transform_points
+    from stages.memorization.recognition import bop_image_ids
     from stages.recording.reader import Recording
 
     rec = Recording(recording)
-    ids = [(int(e["scene_id"]), int(e["im_id"])) for e in rec.poke_events() if e.get("event") == "test_image"]
+    ids = bop_image_ids(rec.poke_events(), len(rec))
     frames = [i for i, (_, im) in enumerate(ids) if im == view]
     out = {}
     for frame in rec.frames(frames):
@@ -44,7 +46,7 @@ def scene_clouds(recording: Path, cameras: dict, view: int, voxel_m: float, min_
         T = cameras[(k, view)] if T_world_cam_view is None else T_world_cam_view
         depth = frame.depth
         pts, _ = PinholeCamera(frame.K, depth.shape[1], depth.shape[0]).backproject(depth)
-        world = pts @ T[:3, :3].T + T[:3, 3]
+        world = transform_points(T, pts)
         world = world[world[:, 2] > min_height_m]
         out[k] = np.unique(np.floor(world / voxel_m), axis=0) * voxel_m + voxel_m / 2
     return out

@@ -35,8 +35,9 @@ def _trial(world, arm, gripper, target: GraspTarget, others: np.ndarray, p: Gras
         return arm.can_reach(T_base_world @ T_world_tool, ready_q)
 
     grasps, replanned = grasps_for_rest(target, plan_params, p)
-    grasp, T_world_grasp, reason, rejections = choose_grasp(grasps, target.T_world_object, load_wsg50(), others,
-                                                            reach, p, target.points)
+    model = load_wsg50(plan_params.stroke_m)
+    grasp, T_world_grasp, reason, rejections = choose_grasp(grasps, target.T_world_object, model, others, reach, p,
+                                                            target.points)
     out: dict[str, Any] = {"obj_id": target.obj_id, "T_world_object": np.round(target.T_world_object, 6).tolist(),
                            "rest_change_deg": round(target.rest_change_deg(), 2), "replanned": replanned,
                            "rejections": rejections, "reason": reason}
